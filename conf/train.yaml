@@ -16,8 +16,13 @@ defaults:
   - trainer: default
   - logger: default
   - callbacks: default
+  - rules: default      # training rules: default (cosine LR, best checkpoint) or paper (He & Hu's fixed rates, last)
+  - budget: cpu         # size: cpu (the embedded default) | paper (ResNet-50, 224 px, 100 epochs, MANO) | smoke
 
-task_name: train
+# Names the run's folder (outputs/<task_name>/runs/<time>): the experiments given on the command line joined by
+# "+", with "@<budget>" when the budget is not cpu (e.g. smoke+table3/fc_critic, table3/fc_critic@paper); "train"
+# without experiments. Set it to name runs yourself.
+task_name: ${handpose_task:}
 # Stages to run, in order (names are keys of `stage`).
 stages: [prior, generator, adversarial]
 # Checkpoint to initialise the first stage from (e.g. a stage-I best.ckpt when running `stages=[generator]`).
@@ -25,6 +30,18 @@ init_from: null
 # Resume an interrupted stage from its own checkpoint (`RUN/<stage>/checkpoints/last.ckpt`); single-stage runs only.
 resume_from: null
 seed: 42
+# Reuse a stage that an earlier run trained with the same settings: same stage config, data, trainer, seed, the same
+# chain of earlier stages and the same code (git commit and uncommitted changes). Rows of the paper's tables that
+# share a stage (e.g. Table 3's FC and GCN rows share stage I) then train it once. The index lives under
+# ${paths.log_dir}/.stage_index; a reused stage's folder says where its checkpoint came from.
+reuse_stages: false
+# What a finished stage keeps: "selected" (the checkpoint tested and handed on, weights only, about 45 MB for
+# ResNet-18; last.ckpt with optimiser state exists only while the stage trains, for resume_from) or "all"
+# (best.ckpt and last.ckpt with optimiser state).
+keep_checkpoints: selected
+# Extra test sets, {name: data config}: every stage is also tested on each (e.g. table1/dexter_object adds
+# `test_data.dexter_object`); results in <stage>/test_results_<name>.json and summary.json's `extra_tests`.
+test_data: {}
 # Test every stage on the test split with its best checkpoint after training.
 test: true
 # Also report the error of always predicting the training set's mean root-relative pose (the baseline to beat).

@@ -6,4 +6,3 @@
 # With other experiments (data, model, budget), list them first: `'+experiment=[smoke,direct_regression]'`; the
 # control takes stage I's optimiser, schedule, epochs and checkpoint rule from whatever they set.
 stages: [direct]
-task_name: direct_regression

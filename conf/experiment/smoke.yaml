@@ -1,23 +1,7 @@
 # @package _global_
-# The whole pipeline on tiny data in well under a minute (used by the tests): `+experiment=smoke`.
+# The whole pipeline on tiny data in well under a minute (used by the tests): budget=smoke with CSV logs only.
+# Combine it with other experiments as a list, smoke first: `'+experiment=[smoke,table3/fc_critic]'` (or use
+# `budget=smoke` with the other experiment).
 defaults:
+  - override /budget: smoke
   - override /logger: csv
-data:
-  num_samples: {train: 48, val: 16, test: 16}
-  image_size: 64
-  batch_size: 16
-  eval_batch_size: 16
-  num_workers: 0
-stage:
-  prior:
-    trainer:
-      max_epochs: 1
-  generator:
-    trainer:
-      max_epochs: 1
-  adversarial:
-    trainer:
-      max_epochs: 1
-trainer:
-  enable_model_summary: false
-  log_every_n_steps: 1

@@ -1,9 +1,14 @@
-# Run folders are timestamped to the microsecond so parallel launches never collide.
+# Run folders are timestamped to the microsecond so parallel launches never collide. A single run lands under its
+# task (outputs/<task_name>/runs/<time>); a multirun in one folder (outputs/multiruns/<time>/<job number>) whatever
+# its jobs run, each job's summary.json naming its task and overrides (python -m handpose.report reads them).
 run:
   dir: ${paths.log_dir}/${task_name}/runs/${now:%Y-%m-%d_%H-%M-%S_%f}
 sweep:
-  dir: ${paths.log_dir}/${task_name}/multiruns/${now:%Y-%m-%d_%H-%M-%S_%f}
+  dir: ${paths.log_dir}/multiruns/${now:%Y-%m-%d_%H-%M-%S_%f}
   subdir: ${hydra.job.num}
+# The sweep definitions of the project's top-level sweeps/ folder (`+sweep=lambda_grid`), from any directory.
+searchpath:
+  - file://${handpose_root:}/sweeps
 job:
   chdir: false
 job_logging:

@@ -13,10 +13,45 @@ PROJECT_ROOT = Path(__file__).resolve().parents[3]
 CONFIG_DIR = PROJECT_ROOT / "conf"
 
 
+def experiments_from_overrides(overrides: list[str]) -> list[str]:
+    """The experiment names in command-line overrides: ``+experiment=a`` and ``'+experiment=[a,b]'`` → ``[a, b]``."""
+    names: list[str] = []
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        if not sep or key.lstrip("+~") != "experiment":
+            continue
+        value = value.strip()
+        if value.startswith("[") and value.endswith("]"):
+            value = value[1:-1]
+        names += [v.strip().strip("'\"") for v in value.split(",") if v.strip()]
+    return names
+
+
+def task_name() -> str:
+    """``${handpose_task:}``: what was run — the command line's experiments joined by ``+``, and ``@<budget>`` when
+    ``budget=`` is on the command line too (``smoke+table3/fc``, ``table3/fc@paper``; ``train`` without experiments).
+
+    Reads the launching Hydra job's overrides; ``train`` outside a Hydra launch.
+    """
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        overrides = [str(o) for o in HydraConfig.get().overrides.task]
+    except Exception:  # composed without Hydra's run config (plain compose API)
+        return "train"
+    name = "+".join(experiments_from_overrides(overrides)) or "train"
+    budgets = [o.split("=", 1)[1] for o in overrides if o.lstrip("+~").startswith("budget=")]
+    if budgets:
+        name += f"@{budgets[-1]}"
+    return name
+
+
 def register_resolvers() -> None:
-    """Register ``${handpose_root:}`` (idempotent); call before composing configs."""
+    """Register ``${handpose_root:}`` and ``${handpose_task:}`` (idempotent); call before composing configs."""
     if not OmegaConf.has_resolver("handpose_root"):
         OmegaConf.register_new_resolver("handpose_root", lambda: str(PROJECT_ROOT))
+    if not OmegaConf.has_resolver("handpose_task"):
+        OmegaConf.register_new_resolver("handpose_task", task_name)
 
 
 MANO_DOWNLOAD_URL = "https://mano.is.tue.mpg.de"
@@ -37,9 +72,7 @@ def _example_command(cfg: DictConfig) -> str:
     except Exception:  # composed without launching (tests, notebooks): no Hydra run config
         pass
     if not args:
-        task = cfg.get("task_name")
-        args = [f"+experiment={task}"] if isinstance(task, str) and task.startswith("paper_") else ["hand_model=mano"]
-        args += ["data=stb", "data.root=/data/STB"]
+        args = ["+experiment=paper_resnet50", "data=stb", "data.root=/data/STB"]
     return " ".join(["python -m handpose.train", *args, f"hand_model.path={MANO_EXAMPLE_PATH}"])
 
 
@@ -66,7 +99,7 @@ def check_hand_model(cfg: DictConfig) -> None:
         else f"hand_model.path={hand.path!r} does not exist"
     )
     raise HandModelConfigError(
-        f"{problem}: this run uses the official MANO hand model (hand_model=mano; every paper_* experiment does), "
+        f"{problem}: this run uses the official MANO hand model (hand_model=mano, which budget=paper and paper_resnet50 select), "
         f"which cannot ship with handpose because the MANO licence forbids redistribution. Download it yourself from "
         f"{MANO_DOWNLOAD_URL} (free registration; never commit the files), unpack it and pass the right-hand file, "
         f"e.g.\n  {_example_command(cfg)}\n(the embedded hand model needs no download: hand_model=embedded, not "

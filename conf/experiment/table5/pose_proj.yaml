@@ -1,0 +1,10 @@
+# @package _global_
+# Table 5 (He & Hu): L_pose + L_proj (no bone losses), at each stage (one run tests stages I, II and III).
+#   python -m handpose.train +experiment=table5/pose_proj
+defaults:
+  - override /rules: paper
+stages: [prior, generator, adversarial]
+reuse_stages: true
+loss:
+  lambda_len: 0.0
+  lambda_dir: 0.0
