@@ -23,6 +23,10 @@ defaults:
 # "+", with "@<budget>" when the budget is not cpu (e.g. smoke+table3/fc_critic, table3/fc_critic@paper); "train"
 # without experiments. Set it to name runs yourself.
 task_name: ${handpose_task:}
+# The sweep definitions of the project's top-level sweeps/ folder (`+sweep=lambda_grid`), found from any directory.
+hydra:
+  searchpath:
+    - file://${handpose_root:}/sweeps
 # Stages to run, in order (names are keys of `stage`).
 stages: [prior, generator, adversarial]
 # Checkpoint to initialise the first stage from (e.g. a stage-I best.ckpt when running `stages=[generator]`).

@@ -6,9 +6,6 @@ run:
 sweep:
   dir: ${paths.log_dir}/multiruns/${now:%Y-%m-%d_%H-%M-%S_%f}
   subdir: ${hydra.job.num}
-# The sweep definitions of the project's top-level sweeps/ folder (`+sweep=lambda_grid`), from any directory.
-searchpath:
-  - file://${handpose_root:}/sweeps
 job:
   chdir: false
 job_logging:
