@@ -18,6 +18,9 @@ def compose_train(overrides: list[str], output_dir: str | None = None, cache_dir
         HydraConfig.instance().set_config(cfg)
         with open_dict(cfg):
             cfg.paths.output_dir = output_dir
+            if not any(o.startswith("paths.log_dir=") for o in overrides):
+                # never the checkout's outputs/ (the stage index of reuse_stages lives there)
+                cfg.paths.log_dir = f"{output_dir}/.logs"
             if cache_dir is not None:
                 cfg.paths.cache_dir = cache_dir
             del cfg.hydra

@@ -10,31 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.fixtures import real_formats
 from tests.helpers import compose_train
-
-WRITERS = {
-    "stb": real_formats.write_stb,
-    "rhd": real_formats.write_rhd,
-    "mpii_nzsl": real_formats.write_mpii_nzsl,
-    "dexter_object": real_formats.write_dexter_object,
-    "egodexter": real_formats.write_egodexter,
-}
-
-
-@pytest.fixture(scope="module")
-def fixture_roots(tmp_path_factory) -> dict[str, str]:
-    roots = {}
-    for name, write in WRITERS.items():
-        root = tmp_path_factory.mktemp(name)
-        write(root)
-        roots[name] = str(root)
-    # The CMU fixture's placeholder pictures are tiny; training crops need images that contain the joints.
-    for js in Path(roots["mpii_nzsl"]).rglob("*.json"):
-        pts = np.asarray(json.loads(js.read_text())["hand_pts"])[:, :2]
-        cv2.imwrite(str(js.with_suffix(".jpg")), np.zeros((int(pts[:, 1].max()) + 50, int(pts[:, 0].max()) + 50, 3), np.uint8))
-    return roots
-
 
 def _smoke(name: str, root: str, out: Path, extra: list[str] = ()) -> dict:
     from handpose.train import run

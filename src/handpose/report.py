@@ -1,13 +1,18 @@
-"""Evaluation report: ``results.json``, the PCK curves (CSV + PNG) and a best/worst/random picture grid.
+"""Reports: a stage's evaluation report, and ``python -m handpose.report`` — runs as tables.
 
-Written by ``python -m handpose.evaluate test`` from the stage's multi-protocol results and its per-sample test
-predictions (already mapped to original-image pixels and the original camera frame).
+- :func:`write_report`: ``results.json``, the PCK curves (CSV + PNG) and a best/worst/random picture grid, written by
+  ``python -m handpose.evaluate test`` from the stage's multi-protocol results and its per-sample test predictions
+  (already mapped to original-image pixels and the original camera frame).
+- :func:`main`: ``python -m handpose.report RUNS_OR_SWEEP_DIRS... [--out DIR]`` reads training runs (a multirun folder
+  expands to its jobs) and writes one table per paper table in the paper's layout, a sweep table (one row per job)
+  and ``pck.png`` (the runs' PCK curves overlaid); see :mod:`handpose.tables`.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -91,3 +96,40 @@ def write_report(
         logger.log_table("eval/metrics", columns=["protocol", "epe_mean", "epe_median", "auc"], data=rows)
         logger.log_image("eval/pictures", images=[v for k, v in files.items() if k.endswith("png")])
     return files
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m handpose.report RUNS_OR_SWEEP_DIRS... [--out DIR]``: print and write the tables."""
+    import argparse
+
+    from handpose.tables import load_runs, write_all
+
+    parser = argparse.ArgumentParser(
+        prog="python -m handpose.report",
+        description="Tabulate training runs: the paper's tables (rows from +experiment=tableN/<row>, mean ± std over "
+        "seeds), a sweep table (one row per job: overrides, status, every stage's test EPE/AUC) and the runs' PCK "
+        "curves, as Markdown, CSV and PNG.",
+    )  # fmt: skip
+    parser.add_argument("paths", nargs="+", help="run folders or multirun (sweep) folders; folders are searched for runs")
+    parser.add_argument("--out", default=None, help="where the files go (default: <first path>/report)")
+    args = parser.parse_args(argv)
+    try:
+        runs = load_runs(args.paths)
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if not runs:
+        print(f"error: no runs (folders with summary.json) under {' '.join(args.paths)}", file=sys.stderr)
+        return 2
+    out = Path(args.out) if args.out else Path(args.paths[0]) / "report"
+    written = write_all(runs, out)
+    for table, _ in written["tables"]:
+        print(table.markdown())
+    sweep, _ = written["sweep"]
+    print(sweep.markdown())
+    print(f"written to {out}: " + ", ".join(sorted(p.name for p in out.iterdir())))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

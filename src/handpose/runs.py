@@ -26,9 +26,18 @@ log = logging.getLogger(__name__)
 STATUSES = ("running", "completed", "failed")
 
 
+def is_rank_zero() -> bool:
+    """Whether this process is the first of its job (DDP ranks and SLURM tasks read the launcher's environment)."""
+    from lightning.pytorch.utilities import rank_zero_only
+
+    return getattr(rank_zero_only, "rank", 0) == 0
+
+
 def write_summary(out_dir: str | Path, summary: dict[str, Any]) -> Path:
-    """Write ``summary.json`` in ``out_dir`` atomically (temporary file + rename)."""
+    """Write ``summary.json`` in ``out_dir`` atomically (temporary file + rename); other DDP ranks write nothing."""
     path = Path(out_dir) / "summary.json"
+    if not is_rank_zero():
+        return path
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(summary, indent=2, default=float))
     os.replace(tmp, path)
@@ -141,7 +150,7 @@ class StageStore:
         return entry
 
     def add(self, key: str | None, row: dict[str, Any], stage_dir: str | Path) -> None:
-        if key is None or not row.get("checkpoint"):
+        if key is None or not row.get("checkpoint") or not is_rank_zero():
             return
         self.root.mkdir(parents=True, exist_ok=True)
         entry = {"row": {k: v for k, v in row.items() if k != "minutes"}, "stage_dir": str(Path(stage_dir).resolve())}

@@ -25,7 +25,7 @@ import lightning as L
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from handpose.runs import StageStore, command_line_overrides, read_summary, stage_key, write_summary
+from handpose.runs import StageStore, command_line_overrides, is_rank_zero, read_summary, stage_key, write_summary
 from handpose.utils.config import HandModelConfigError, check_hand_model, register_resolvers
 
 log = logging.getLogger("handpose.train")
@@ -111,12 +111,14 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         found = store.find(key) if store else None
         stage_dir = out_dir / name
         if found:
-            row, module, trainer = _reuse_stage(cfg, name, found, stage_dir)
+            row, module = _reuse_stage(cfg, name, found, stage_dir)
         else:
-            row, module, trainer = _train_stage(cfg, name, datamodule, init_from, stage_dir, keep)
+            row, module = _train_stage(cfg, name, datamodule, init_from, stage_dir, keep)
             if store:
                 store.add(key, row, stage_dir)
         if cfg.test and extra_data:
+            # a trainer without loggers: the other dataset's hyper-parameters (protocols) differ from the model's
+            trainer = _test_trainer(cfg, name, stage_dir)
             for data_name, extra in extra_data.items():
                 trainer.test(module, datamodule=extra, ckpt_path=row["checkpoint"] or None, weights_only=True)
                 results = module.test_results
@@ -137,7 +139,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     return summary
 
 
-def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | None, stage_dir: Path, keep: str) -> tuple[dict[str, Any], Any, Any]:
+def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | None, stage_dir: Path, keep: str) -> tuple[dict[str, Any], Any]:
     """Fit one stage, keep its checkpoints by ``keep_checkpoints`` and test the selected one."""
     stage_cfg = cfg.stage[name]
     select = stage_cfg.get("select", "best")
@@ -203,7 +205,7 @@ def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | N
     _write_eval_config(cfg, module, stage_dir, chosen)
     row["minutes"] = (time.time() - started) / 60.0
     _finish_wandb(loggers)
-    return row, module, trainer
+    return row, module
 
 
 def _test_row(results: dict[str, Any], headline: str) -> dict[str, Any]:
@@ -218,7 +220,7 @@ def _test_row(results: dict[str, Any], headline: str) -> dict[str, Any]:
     }
 
 
-def _reuse_stage(cfg: DictConfig, name: str, found: dict[str, Any], stage_dir: Path) -> tuple[dict[str, Any], Any, Any]:
+def _reuse_stage(cfg: DictConfig, name: str, found: dict[str, Any], stage_dir: Path) -> tuple[dict[str, Any], Any]:
     """A stage trained before with the same settings: its checkpoint and test results, nothing retrained."""
     stage_cfg = cfg.stage[name]
     module = hydra.utils.instantiate(stage_cfg.module, _convert_="all")
@@ -232,9 +234,13 @@ def _reuse_stage(cfg: DictConfig, name: str, found: dict[str, Any], stage_dir: P
     (stage_dir / "reused_from.json").write_text(json.dumps({"stage_dir": str(source), "checkpoint": row["checkpoint"]}, indent=2))
     _write_eval_config(cfg, module, stage_dir, row["checkpoint"])
     log.info("stage %s: reused from %s (same settings and code; reuse_stages=false retrains)", name, source)
-    trainer_cfg = OmegaConf.merge(OmegaConf.to_container(cfg.trainer), stage_cfg.get("trainer") or {})
-    trainer = hydra.utils.instantiate(trainer_cfg, logger=False, callbacks=[], default_root_dir=str(stage_dir), _convert_="all")
-    return row, module, trainer
+    return row, module
+
+
+def _test_trainer(cfg: DictConfig, name: str, stage_dir: Path) -> Any:
+    """A trainer for testing only (no loggers, no callbacks) with the stage's device and precision settings."""
+    trainer_cfg = OmegaConf.merge(OmegaConf.to_container(cfg.trainer), cfg.stage[name].get("trainer") or {})
+    return hydra.utils.instantiate(trainer_cfg, logger=False, callbacks=[], default_root_dir=str(stage_dir), _convert_="all")
 
 
 def _with_splits(datamodule: Any) -> Any:
@@ -306,7 +312,8 @@ def record_failure(cfg: DictConfig, error: BaseException) -> dict[str, Any]:
                    "output_dir": str(out_dir)}  # fmt: skip
     out_dir.mkdir(parents=True, exist_ok=True)
     summary.update(status="failed", error=f"{type(error).__name__}: {error}")
-    (out_dir / "error.txt").write_text("".join(traceback.format_exception(error)))
+    if is_rank_zero():
+        (out_dir / "error.txt").write_text("".join(traceback.format_exception(error)))
     write_summary(out_dir, summary)
     return summary
 

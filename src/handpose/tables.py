@@ -1,0 +1,364 @@
+"""Runs → tables: the paper's tables in its layout, a sweep table, and the runs' PCK curves overlaid.
+
+A run is a folder written by ``python -m handpose.train`` (its ``summary.json`` records the command-line overrides,
+the status, the seed and one row per stage; each stage folder has ``test_results.json``). The experiment files under
+``conf/experiment/table<N>/<row>.yaml`` name the paper's rows, so a run's ``+experiment=table3/fc`` says where it
+goes. Runs of the same row, dataset and budget are aggregated over seeds: mean ± standard deviation (n − 1) and n.
+Used by ``python -m handpose.report`` (:func:`handpose.report.main`).
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from handpose.runs import find_runs, read_summary
+from handpose.utils.config import experiments_from_overrides
+
+log = logging.getLogger(__name__)
+
+#: Experiments that set a budget rather than a table row.
+BUDGET_EXPERIMENTS = {"smoke": "smoke", "paper_resnet50": "paper"}
+#: Stage names in the paper's order and how the tables print them.
+STAGE_LABELS = {"direct": "direct regression (control)", "prior": "I (prior)", "generator": "II (generator)",
+                "adversarial": "III (critic)"}  # fmt: skip
+DATASET_LABELS = {"synthetic": "embedded synthetic", "stb": "STB", "rhd": "RHD", "mpii_nzsl": "MPII+NZSL",
+                  "dexter_object": "Dexter+Object", "egodexter": "EgoDexter"}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class TableSpec:
+    """One of He & Hu's tables: its rows (experiment row name → label) and which stages its cells show."""
+
+    number: int
+    title: str
+    rows: dict[str, str]
+    stages: str  # "last": the row's last stage; "each": one column per stage
+
+
+PAPER_TABLES = {
+    1: TableSpec(1, "Comparison on the benchmarks (the full pipeline, stage III)",
+                 {"stb": "STB", "rhd": "RHD", "mpii_nzsl": "MPII+NZSL", "dexter_object": "Dexter+Object",
+                  "egodexter": "EgoDexter"}, "last"),
+    2: TableSpec(2, "The three stages", {"stages": "stages"}, "each"),
+    3: TableSpec(3, "Deformation network: FC vs GCN, without and with the critic",
+                 {"fc": "1: FC", "fc_critic": "2: FC + critic", "gcn": "3: GCN", "gcn_critic": "4: GCN + critic"},
+                 "last"),
+    4: TableSpec(4, "Critic: multi-source vs single-source (stage III)",
+                 {"multi": "multi-source (image + pose + KCS)", "single": "single-source (pose)"}, "last"),
+    5: TableSpec(5, "Losses at each stage",
+                 {"pose_proj": "L_pose + L_proj", "pose_proj_len": "+ L_len", "pose_proj_dir": "+ L_dir",
+                  "all": "all (+ L_len + L_dir)"}, "each"),
+}  # fmt: skip
+#: He & Hu's reported Table 1 (mean 3D EPE in mm; MPII+NZSL 2D error in px).
+PAPER_TABLE1 = {"stb": 3.97, "rhd": 12.40, "mpii_nzsl": 9.87, "dexter_object": 16.12, "egodexter": 34.98}
+
+
+@dataclass
+class Run:
+    """One run folder, as the report sees it."""
+
+    path: Path
+    summary: dict[str, Any]
+    experiments: list[str] = field(default_factory=list)
+    budget: str = "cpu"
+
+    @property
+    def status(self) -> str:
+        return str(self.summary.get("status", "unknown"))
+
+    @property
+    def seed(self) -> int | None:
+        return self.summary.get("seed")
+
+    @property
+    def dataset(self) -> str:
+        return str(self.summary.get("data") or "?")
+
+    @property
+    def rows(self) -> dict[str, dict[str, Any]]:
+        return {r["stage"]: r for r in self.summary.get("stages", [])}
+
+    def table_rows(self) -> list[tuple[int, str]]:
+        """The paper-table rows this run is: ``[(table number, row name)]`` from its ``tableN/row`` experiments."""
+        out = []
+        for e in self.experiments:
+            head, _, row = e.partition("/")
+            if head.startswith("table") and head[5:].isdigit() and row:
+                out.append((int(head[5:]), row))
+        return out
+
+    def test_results(self, stage: str, data: str | None = None) -> dict[str, Any] | None:
+        import json
+
+        name = "test_results.json" if data is None else f"test_results_{data}.json"
+        path = self.path / stage / name
+        return json.loads(path.read_text()) if path.is_file() else None
+
+
+def load_runs(paths: list[str | Path]) -> list[Run]:
+    """Every run below ``paths`` (multirun folders expand to their jobs), with its experiments and budget parsed."""
+    runs = []
+    for path in find_runs(paths):
+        summary = read_summary(path)
+        overrides = [str(o) for o in summary.get("overrides", [])]
+        experiments = experiments_from_overrides(overrides)
+        budget = "cpu"
+        for e in experiments:
+            budget = BUDGET_EXPERIMENTS.get(e, budget)
+        for o in overrides:
+            if o.lstrip("+~").startswith("budget="):
+                budget = o.split("=", 1)[1]
+        runs.append(Run(path, summary, experiments, budget))
+    return runs
+
+
+# -- cells ---------------------------------------------------------------------------------------------------------
+@dataclass
+class Cell:
+    values: list[float]
+    protocol: str | None = None
+
+    @property
+    def n(self) -> int:
+        return len(self.values)
+
+    @property
+    def mean(self) -> float:
+        return float(np.mean(self.values)) if self.values else math.nan
+
+    @property
+    def std(self) -> float:
+        return float(np.std(self.values, ddof=1)) if len(self.values) > 1 else math.nan
+
+    def text(self) -> str:
+        if not self.values:
+            return "–"
+        if self.n == 1:
+            return f"{self.mean:.2f}"
+        return f"{self.mean:.2f} ± {self.std:.2f} (n={self.n})"
+
+
+def _stage_value(run: Run, stage: str, data: str | None) -> tuple[float, str] | None:
+    """``(test EPE, protocol)`` of ``stage`` on the run's own test set, or on extra test set ``data``."""
+    if data is None:
+        row = run.rows.get(stage)
+        if row is None or row.get("test_epe") is None:
+            return None
+        return float(row["test_epe"]), str(row.get("protocol") or "?")
+    extra = (run.summary.get("extra_tests") or {}).get(data)
+    if not extra or stage not in extra.get("stages", {}):
+        return None
+    return float(extra["stages"][stage]["test_epe"]), str(extra.get("protocol") or "?")
+
+
+def _last_stage(run: Run) -> str | None:
+    stages = [r["stage"] for r in run.summary.get("stages", [])]
+    return stages[-1] if stages else None
+
+
+@dataclass
+class Table:
+    """A rendered table: a caption, a header and rows of cells (and their raw numbers for the CSV)."""
+
+    name: str
+    caption: str
+    header: list[str]
+    rows: list[list[str]]
+    records: list[dict[str, Any]]
+
+    def markdown(self) -> str:
+        lines = [f"**{self.name}.** {self.caption}", "", "| " + " | ".join(self.header) + " |",
+                 "|" + "|".join("---" for _ in self.header) + "|"]  # fmt: skip
+        lines += ["| " + " | ".join(r) + " |" for r in self.rows]
+        return "\n".join(lines) + "\n"
+
+    def write(self, out_dir: Path, stem: str) -> list[Path]:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        md, csv_path = out_dir / f"{stem}.md", out_dir / f"{stem}.csv"
+        md.write_text(self.markdown())
+        keys = sorted({k for r in self.records for k in r}, key=lambda k: (k not in _CSV_ORDER, _CSV_ORDER.index(k) if k in _CSV_ORDER else 0, k))
+        with open(csv_path, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=keys)
+            writer.writeheader()
+            writer.writerows(self.records)
+        return [md, csv_path]
+
+
+_CSV_ORDER = ["table", "row", "dataset", "stage", "protocol", "mean", "std", "n", "values", "budget"]
+
+
+def _unit(protocol: str | None) -> str:
+    return "px" if protocol == "pixel2d" else "mm"
+
+
+def _caption_protocols(cells: list[Cell]) -> str:
+    protocols = sorted({c.protocol for c in cells if c.protocol})
+    return ", ".join(f"{p} ({_unit(p)})" for p in protocols) or "—"
+
+
+def paper_tables(runs: list[Run]) -> list[Table]:
+    """One table per paper table (and budget) present among ``runs``, in the paper's layout."""
+    done = [r for r in runs if r.status == "completed"]
+    failed = [r for r in runs if r.status != "completed"]
+    tables = []
+    for number, spec in PAPER_TABLES.items():
+        members = [(r, row) for r in done for t, row in r.table_rows() if t == number and row in spec.rows]
+        for budget in sorted({r.budget for r, _ in members}):
+            group = [(r, row) for r, row in members if r.budget == budget]
+            n_failed = sum(1 for r in failed if r.budget == budget and any(t == number for t, _ in r.table_rows()))
+            tables.append(_paper_table(spec, group, budget, n_failed))
+    return tables
+
+
+def _paper_table(spec: TableSpec, group: list[tuple[Run, str]], budget: str, n_failed: int) -> Table:
+    records: list[dict[str, Any]] = []
+    all_cells: list[Cell] = []
+
+    def record(row: str, dataset: str, stage: str, cell: Cell) -> None:
+        all_cells.append(cell)
+        records.append({"table": spec.number, "row": row, "dataset": dataset, "stage": stage, "protocol": cell.protocol,
+                        "mean": cell.mean, "std": cell.std, "n": cell.n,
+                        "values": " ".join(f"{v:.4f}" for v in cell.values), "budget": budget})  # fmt: skip
+
+    if spec.number == 1:  # one row, datasets as columns (the test-only sets through the run's extra tests)
+        header, cells = ["", *[spec.rows[k] for k in spec.rows]], []
+        for key in spec.rows:
+            values, protocol = [], None
+            for run, row in group:
+                if row != key or (stage := _last_stage(run)) is None:
+                    continue
+                got = _stage_value(run, stage, key if key in ("dexter_object", "egodexter") else None)
+                if got:
+                    values.append(got[0])
+                    protocol = got[1]
+            cell = Cell(values, protocol)
+            record(key, key, "last", cell)
+            cells.append(cell.text())
+        rows = [["ours", *cells], ["He & Hu (reported)", *[f"{PAPER_TABLE1[k]:.2f}" for k in spec.rows]]]
+    else:
+        datasets = sorted({r.dataset for r, _ in group})
+        if spec.stages == "each":
+            stages = [s for s in STAGE_LABELS if any(s in r.rows for r, _ in group)]
+            columns = [(d, s) for d in datasets for s in stages]
+            header = ["", *[f"{DATASET_LABELS.get(d, d)}, {STAGE_LABELS[s]}" if len(datasets) > 1 else STAGE_LABELS[s]
+                            for d, s in columns]]  # fmt: skip
+        else:
+            columns = [(d, "last") for d in datasets]
+            header = ["", *[DATASET_LABELS.get(d, d) for d in datasets]]
+        rows = []
+        for key, label in spec.rows.items():
+            line = [label]
+            present = False
+            for d, s in columns:
+                values, protocol = [], None
+                for run, row in group:
+                    if row != key or run.dataset != d:
+                        continue
+                    stage = _last_stage(run) if s == "last" else s
+                    got = _stage_value(run, stage, None) if stage else None
+                    if got:
+                        values.append(got[0])
+                        protocol = got[1]
+                cell = Cell(values, protocol)
+                present |= bool(values)
+                record(key, d, s, cell)
+                line.append(cell.text())
+            if present:
+                rows.append(line)
+        if spec.number == 2:  # the error of a model that learns nothing, for scale
+            line = ["mean-pose baseline"]
+            for d, s in columns:
+                values = [float(r.summary["mean_pose_baseline_test_epe"]) for r, _ in group
+                          if r.dataset == d and r.summary.get("mean_pose_baseline_test_epe") is not None]  # fmt: skip
+                cell = Cell(sorted(set(values))[:1] if values else [])  # the same test set for every seed
+                line.append(cell.text())
+            rows.append(line)
+        if spec.stages == "each" and len(datasets) == 1:
+            header[0] = DATASET_LABELS.get(datasets[0], datasets[0])
+    seeds = sorted({r.seed for r, _ in group if r.seed is not None})
+    caption = (f"{spec.title} (He & Hu, Table {spec.number}). Test error under {_caption_protocols(all_cells)}, "
+               f"budget={budget}; mean ± std over seeds {seeds} (n runs per cell)"
+               + (f"; {n_failed} failed run(s) left out" if n_failed else "") + ".")  # fmt: skip
+    return Table(f"Table {spec.number}", caption, header, rows, records)
+
+
+# -- sweeps and curves ---------------------------------------------------------------------------------------------
+def sweep_table(runs: list[Run]) -> Table:
+    """One row per run: its overrides (those that differ between the runs), status, every stage's test EPE/AUC."""
+    if not runs:
+        raise ValueError("no runs to tabulate")
+    common = set.intersection(*(set(map(str, r.summary.get("overrides", []))) for r in runs))
+    stages = [s for s in [*STAGE_LABELS, *sorted({s for r in runs for s in r.rows})] if any(s in r.rows for r in runs)]
+    stages = list(dict.fromkeys(stages))
+    header = ["job", "overrides", "status", *[f"{s} EPE / AUC" for s in stages], "error"]
+    rows, records = [], []
+    for run in runs:
+        overrides = [o for o in map(str, run.summary.get("overrides", [])) if o not in common]
+        cells = []
+        rec: dict[str, Any] = {"job": run.path.name, "path": str(run.path), "overrides": " ".join(overrides),
+                               "status": run.status}  # fmt: skip
+        for s in stages:
+            row = run.rows.get(s)
+            if row and row.get("test_epe") is not None:
+                cells.append(f"{row['test_epe']:.2f} / {row['test_auc']:.3f}")
+                rec[f"{s}_test_epe"], rec[f"{s}_test_auc"] = row["test_epe"], row["test_auc"]
+                rec[f"{s}_best_val_epe"] = row.get("best_val_epe")
+            else:
+                cells.append("–")
+        error = str(run.summary.get("error") or "")
+        rec["error"] = error
+        rows.append([run.path.name, " ".join(overrides) or "(none)", run.status, *cells, error[:80].replace("|", "/")])
+        records.append(rec)
+    caption = f"{len(runs)} runs" + (f"; common overrides: {' '.join(sorted(common))}" if common else "") + "."
+    return Table("Sweep", caption, header, rows, records)
+
+
+def pck_curves(runs: list[Run]) -> dict[str, tuple[list[float], list[float]]]:
+    """The last stage's headline PCK curve per run group (table row or run name, dataset), averaged over seeds."""
+    groups: dict[str, list[tuple[list[float], list[float]]]] = {}
+    for run in runs:
+        stage = _last_stage(run)
+        results = run.test_results(stage) if stage and run.status == "completed" else None
+        if not results:
+            continue
+        protocol = run.rows[stage].get("protocol") or next(iter(results))
+        if protocol not in results:
+            continue
+        rows = run.table_rows()
+        name = (f"table{rows[0][0]}/{rows[0][1]}" if rows else ("+".join(run.experiments) or run.path.name))
+        label = f"{name} [{run.dataset}, {protocol}]"
+        groups.setdefault(label, []).append((results[protocol]["thresholds"], results[protocol]["pck"]))
+    curves = {}
+    for label, items in groups.items():
+        grid = items[0][0]
+        same = [p for t, p in items if t == grid]
+        curves[f"{label} n={len(same)}"] = (grid, list(np.mean(np.asarray(same, dtype=float), axis=0)))
+    return curves
+
+
+def write_all(runs: list[Run], out_dir: str | Path) -> dict[str, Any]:
+    """Write every paper table, the sweep table (Markdown + CSV) and ``pck.png`` into ``out_dir``."""
+    from handpose.viz import plot_pck
+
+    out = Path(out_dir)
+    written: dict[str, Any] = {"tables": [], "sweep": None, "pck": None}
+    for table in paper_tables(runs):
+        budget = table.records[0]["budget"] if table.records else "cpu"
+        stem = f"table{table.records[0]['table']}" + ("" if budget == "cpu" else f"_{budget}")
+        written["tables"].append((table, table.write(out, stem)))
+    sweep = sweep_table(runs)
+    written["sweep"] = (sweep, sweep.write(out, "sweep"))
+    curves = pck_curves(runs)
+    if curves:
+        units = {_unit(label.rsplit(", ", 1)[-1].split("]")[0]) for label in curves}
+        plot_pck(curves, out / "pck.png", xlabel=f"error threshold ({'/'.join(sorted(units))})",
+                 title="PCK of each run's last stage (headline protocol)")  # fmt: skip
+        written["pck"] = out / "pck.png"
+    return written
