@@ -145,7 +145,7 @@ def test_select_last_tests_and_hands_on_the_last_epoch_model(tmp_path, cache_dir
     for row in summary["stages"]:
         assert row["select"] == "last"
         assert row["checkpoint"] == str(tmp_path / row["stage"] / "checkpoints" / "last.ckpt")
-        assert (tmp_path / row["stage"] / "checkpoints" / "best.ckpt").is_file()  # still saved, just not used
+        assert not (tmp_path / row["stage"] / "checkpoints" / "best.ckpt").exists()  # not used: not kept
         assert (tmp_path / row["stage"] / "test_results.json").is_file()
         assert str(row["checkpoint"]) in (tmp_path / row["stage"] / "eval.yaml").read_text()
     assert tested == [str(tmp_path / s / "checkpoints" / "last.ckpt") for s in ("prior", "generator")]

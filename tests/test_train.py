@@ -26,7 +26,7 @@ def test_smoke_pipeline_trains_tests_and_checkpoints(tmp_path, cache_dir):
         assert (tmp_path / r["stage"] / "eval.yaml").is_file()
     row = summary["stages"][0]
     best, last = Path(row["checkpoint"]), tmp_path / "prior" / "checkpoints" / "last.ckpt"
-    assert best.name == "best.ckpt" and best.is_file() and last.is_file()
+    assert best.name == "best.ckpt" and best.is_file() and not last.exists()  # keep_checkpoints=selected
     # checkpoints hold primitives only: they load with weights_only=True, and the module rebuilds from them
     ckpt = torch.load(best, map_location="cpu", weights_only=True)
     assert ckpt["hyper_parameters"]["backbone"] == "resnet18"

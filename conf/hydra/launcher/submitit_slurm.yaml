@@ -4,13 +4,13 @@
 #       hydra.launcher.partition=gpu hydra.launcher.timeout_min=1440
 # One task per GPU: tasks_per_node and gpus_per_node follow trainer.devices, so `trainer=ddp trainer.devices=4`
 # asks for 4 GPUs and 4 tasks and Lightning's SLURM environment makes each task one DDP rank (never `ddp_spawn`
-# under SLURM). Requeue: SLURM signals USR1 `signal_delay_s` before the time limit or on preemption; Lightning
-# saves the interrupted stage and requeues the job (its SLURM auto-requeue), up to `max_num_timeout` times for
-# time-outs. A requeued job starts its run again in the same folder: with `reuse_stages=true` the stages it had
-# finished are not retrained. Every value below can be overridden as hydra.launcher.<key>=...
+# under SLURM). Requeue: submitit asks SLURM for USR2 `signal_delay_s` before the time limit (and on preemption)
+# and then resubmits the job (time-outs up to `max_num_timeout` times); the job starts again in the same folder and,
+# with `reuse_stages=true`, skips the stages it had finished (the interrupted stage starts over). Every value below
+# can be overridden as hydra.launcher.<key>=...
 _target_: hydra_plugins.hydra_submitit_launcher.submitit_launcher.SlurmLauncher
 submitit_folder: ${hydra.sweep.dir}/.submitit/%j
-timeout_min: 720            # per job; a paper-budget three-stage run needs about a day on one GPU: raise it
+timeout_min: 720            # minutes per job; raise it for budget=paper (3 × 100 epochs)
 cpus_per_task: 8            # data-loader workers (data.num_workers) + 1
 gpus_per_node: ${oc.select:trainer.devices,1}
 tasks_per_node: ${oc.select:trainer.devices,1}
