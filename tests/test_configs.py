@@ -60,7 +60,7 @@ def test_stage_module_instantiates_with_primitive_hparams(tmp_path):
 
 
 @pytest.mark.parametrize("experiment", _options("experiment"))
-def test_every_experiment_builds_its_stage_modules(experiment, tmp_path):
+def test_every_experiment_builds_its_stage_modules(experiment, tmp_path, mano_file):
     import hydra
 
     from handpose.models.deformation import DeformationFC, DeformationGCN
@@ -68,13 +68,7 @@ def test_every_experiment_builds_its_stage_modules(experiment, tmp_path):
     overrides = [f"+experiment={experiment}"]
     if compose_train(overrides, output_dir=str(tmp_path)).hand_model.source == "mano":
         # paper experiments need the official MANO file: a MANO-format pickle of random arrays stands in for it
-        import pickle
-
-        from tests.test_hand_model import fake_mano_arrays
-
-        with open(tmp_path / "MANO_RIGHT.pkl", "wb") as fh:
-            pickle.dump(fake_mano_arrays(), fh, protocol=2)
-        overrides.append(f"hand_model.path={tmp_path / 'MANO_RIGHT.pkl'}")
+        overrides.append(f"hand_model.path={mano_file}")
     cfg = compose_train(overrides, output_dir=str(tmp_path))
     module = hydra.utils.instantiate(cfg.stage.adversarial.module, _convert_="all")
     expected = DeformationFC if cfg.model.deformation == "fc" else DeformationGCN

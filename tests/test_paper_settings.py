@@ -4,7 +4,6 @@ and ``stage.<name>.select``."""
 from __future__ import annotations
 
 import os
-import pickle
 import subprocess
 import sys
 
@@ -12,20 +11,10 @@ import pytest
 
 from handpose.utils.config import CONFIG_DIR, HandModelConfigError, check_hand_model
 from tests.helpers import compose_train
-from tests.test_hand_model import fake_mano_arrays
 
 PAPER_EXPERIMENTS = sorted(p.stem for p in (CONFIG_DIR / "experiment").glob("paper_*.yaml"))
 PAPER_STAGES = ("prior", "generator", "adversarial")
 PAPER_LR = {"prior": 1e-3, "generator": 1e-4, "adversarial": 1e-4}
-
-
-@pytest.fixture(scope="module")
-def mano_file(tmp_path_factory) -> str:
-    """A MANO-format right-hand model (random arrays in the official layout), as a plain pickle."""
-    path = tmp_path_factory.mktemp("mano") / "MANO_RIGHT.pkl"
-    with open(path, "wb") as fh:
-        pickle.dump(fake_mano_arrays(), fh, protocol=2)
-    return str(path)
 
 
 def test_there_is_a_paper_experiment():

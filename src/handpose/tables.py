@@ -46,7 +46,7 @@ PAPER_TABLES = {
     1: TableSpec(1, "Comparison on the benchmarks (the full pipeline, stage III)",
                  {"stb": "STB", "rhd": "RHD", "mpii_nzsl": "MPII+NZSL", "dexter_object": "Dexter+Object",
                   "egodexter": "EgoDexter"}, "last"),
-    2: TableSpec(2, "The three stages", {"stages": "stages"}, "each"),
+    2: TableSpec(2, "The three stages, each tested", {"stages": "stages"}, "each"),
     3: TableSpec(3, "Deformation network: FC vs GCN, without and with the critic",
                  {"fc": "1: FC", "fc_critic": "2: FC + critic", "gcn": "3: GCN", "gcn_critic": "4: GCN + critic"},
                  "last"),
@@ -206,7 +206,7 @@ def _caption_protocols(cells: list[Cell]) -> str:
 def paper_tables(runs: list[Run]) -> list[Table]:
     """One table per paper table (and budget) present among ``runs``, in the paper's layout."""
     done = [r for r in runs if r.status == "completed"]
-    failed = [r for r in runs if r.status != "completed"]
+    failed = [r for r in runs if r.status == "failed"]
     tables = []
     for number, spec in PAPER_TABLES.items():
         members = [(r, row) for r in done for t, row in r.table_rows() if t == number and row in spec.rows]
@@ -242,6 +242,24 @@ def _paper_table(spec: TableSpec, group: list[tuple[Run, str]], budget: str, n_f
             record(key, key, "last", cell)
             cells.append(cell.text())
         rows = [["ours", *cells], ["He & Hu (reported)", *[f"{PAPER_TABLE1[k]:.2f}" for k in spec.rows]]]
+    elif spec.number == 2:  # one row per stage, datasets as columns
+        datasets = sorted({r.dataset for r, _ in group})
+        header = ["stage", *[DATASET_LABELS.get(d, d) for d in datasets]]
+        rows = []
+        for stage in [s for s in STAGE_LABELS if any(s in r.rows for r, _ in group)]:
+            line = [STAGE_LABELS[stage]]
+            for d in datasets:
+                got = [_stage_value(r, stage, None) for r, _ in group if r.dataset == d]
+                cell = Cell([g[0] for g in got if g], next((g[1] for g in got if g), None))
+                record("stages", d, stage, cell)
+                line.append(cell.text())
+            rows.append(line)
+        line = ["mean-pose baseline"]  # the error of a model that learns nothing, for scale
+        for d in datasets:
+            values = sorted({float(r.summary["mean_pose_baseline_test_epe"]) for r, _ in group
+                             if r.dataset == d and r.summary.get("mean_pose_baseline_test_epe") is not None})  # fmt: skip
+            line.append(Cell(values[:1]).text())  # the same test set for every seed
+        rows.append(line)
     else:
         datasets = sorted({r.dataset for r, _ in group})
         if spec.stages == "each":
@@ -249,6 +267,8 @@ def _paper_table(spec: TableSpec, group: list[tuple[Run, str]], budget: str, n_f
             columns = [(d, s) for d in datasets for s in stages]
             header = ["", *[f"{DATASET_LABELS.get(d, d)}, {STAGE_LABELS[s]}" if len(datasets) > 1 else STAGE_LABELS[s]
                             for d, s in columns]]  # fmt: skip
+            if len(datasets) == 1:
+                header[0] = DATASET_LABELS.get(datasets[0], datasets[0])
         else:
             columns = [(d, "last") for d in datasets]
             header = ["", *[DATASET_LABELS.get(d, d) for d in datasets]]
@@ -272,16 +292,6 @@ def _paper_table(spec: TableSpec, group: list[tuple[Run, str]], budget: str, n_f
                 line.append(cell.text())
             if present:
                 rows.append(line)
-        if spec.number == 2:  # the error of a model that learns nothing, for scale
-            line = ["mean-pose baseline"]
-            for d, s in columns:
-                values = [float(r.summary["mean_pose_baseline_test_epe"]) for r, _ in group
-                          if r.dataset == d and r.summary.get("mean_pose_baseline_test_epe") is not None]  # fmt: skip
-                cell = Cell(sorted(set(values))[:1] if values else [])  # the same test set for every seed
-                line.append(cell.text())
-            rows.append(line)
-        if spec.stages == "each" and len(datasets) == 1:
-            header[0] = DATASET_LABELS.get(datasets[0], datasets[0])
     seeds = sorted({r.seed for r, _ in group if r.seed is not None})
     caption = (f"{spec.title} (He & Hu, Table {spec.number}). Test error under {_caption_protocols(all_cells)}, "
                f"budget={budget}; mean ± std over seeds {seeds} (n runs per cell)"
