@@ -131,6 +131,11 @@ def test_report_rebuilds_paper_tables_from_known_numbers(tmp_path):
                   {"stage": "generator", "test_epe": epe, "test_auc": 0.2, "protocol": "root_relative"}]  # fmt: skip
         write_summary(run, {"status": "completed", "overrides": [f"+experiment={row}", f"seed={seed}"], "seed": seed,
                             "data": "synthetic", "stages": stages, "mean_pose_baseline_test_epe": 70.0})  # fmt: skip
+    variant = tmp_path / "multirun" / "8"  # a variant of a row (a method override) is not the row
+    variant.mkdir()
+    write_summary(variant, {"status": "completed", "overrides": ["+experiment=table3/gcn", "seed=4", "loss.lambda_wass=0.0"],
+                            "seed": 4, "data": "synthetic", "stages": [{"stage": "generator", "test_epe": 99.0, "test_auc": 0.0,
+                                                                          "protocol": "root_relative"}]})  # fmt: skip
     failed = tmp_path / "multirun" / "9"
     failed.mkdir()
     write_summary(failed, {"status": "failed", "overrides": ["+experiment=table3/fc", "seed=2"], "seed": 2, "data": "synthetic",

@@ -25,6 +25,10 @@ log = logging.getLogger(__name__)
 
 #: Experiments that set a budget rather than a table row.
 BUDGET_EXPERIMENTS = {"smoke": "smoke", "paper_resnet50": "paper"}
+#: Override prefixes that leave a run in its table row (where and how big it runs, not what it does).
+NOT_A_VARIANT = ("experiment=", "seed=", "budget=", "paths.", "hydra.", "data.root=", "data.mix=", "data.num_workers=",
+                 "test_data.", "hand_model.path=", "trainer.devices=", "trainer.accelerator=", "trainer.num_nodes=",
+                 "logger", "callbacks")  # fmt: skip
 #: Stage names in the paper's order and how the tables print them.
 STAGE_LABELS = {"direct": "direct regression (control)", "prior": "I (prior)", "generator": "II (generator)",
                 "adversarial": "III (critic)"}  # fmt: skip
@@ -85,8 +89,19 @@ class Run:
     def rows(self) -> dict[str, dict[str, Any]]:
         return {r["stage"]: r for r in self.summary.get("stages", [])}
 
+    @property
+    def variant_overrides(self) -> list[str]:
+        """Overrides that change the method (anything but seed, budget, paths, devices, logging, data locations)."""
+        return [o for o in map(str, self.summary.get("overrides", [])) if not o.lstrip("+~").startswith(NOT_A_VARIANT)]
+
     def table_rows(self) -> list[tuple[int, str]]:
-        """The paper-table rows this run is: ``[(table number, row name)]`` from its ``tableN/row`` experiments."""
+        """The paper-table rows this run is: ``[(table number, row name)]`` from its ``tableN/row`` experiments.
+
+        A run with overrides that change the method (e.g. ``loss.lambda_wass=0``) is a variant of its row, not the
+        row: it is in no paper table (the sweep table lists it).
+        """
+        if self.variant_overrides:
+            return []
         out = []
         for e in self.experiments:
             head, _, row = e.partition("/")
@@ -342,7 +357,8 @@ def pck_curves(runs: list[Run]) -> dict[str, tuple[list[float], list[float]]]:
         if protocol not in results:
             continue
         rows = run.table_rows()
-        name = (f"table{rows[0][0]}/{rows[0][1]}" if rows else ("+".join(run.experiments) or run.path.name))
+        name = (f"table{rows[0][0]}/{rows[0][1]}" if rows
+                else " ".join(["+".join(run.experiments), *run.variant_overrides]).strip() or run.path.name)  # fmt: skip
         label = f"{name} [{run.dataset}, {protocol}]"
         groups.setdefault(label, []).append((results[protocol]["thresholds"], results[protocol]["pck"]))
     curves = {}
