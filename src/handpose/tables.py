@@ -324,10 +324,12 @@ def sweep_table(runs: list[Run]) -> Table:
     stages = list(dict.fromkeys(stages))
     header = ["job", "overrides", "status", *[f"{s} EPE / AUC" for s in stages], "error"]
     rows, records = [], []
+    several = len({r.path.parent for r in runs}) > 1  # jobs of several sweeps: name them by sweep and number
     for run in runs:
+        job = f"{run.path.parent.name}/{run.path.name}" if several else run.path.name
         overrides = [o for o in map(str, run.summary.get("overrides", [])) if o not in common]
         cells = []
-        rec: dict[str, Any] = {"job": run.path.name, "path": str(run.path), "overrides": " ".join(overrides),
+        rec: dict[str, Any] = {"job": job, "overrides": " ".join(overrides),
                                "status": run.status}  # fmt: skip
         for s in stages:
             row = run.rows.get(s)
@@ -339,7 +341,7 @@ def sweep_table(runs: list[Run]) -> Table:
                 cells.append("–")
         error = str(run.summary.get("error") or "")
         rec["error"] = error
-        rows.append([run.path.name, " ".join(overrides) or "(none)", run.status, *cells, error[:80].replace("|", "/")])
+        rows.append([job, " ".join(overrides) or "(none)", run.status, *cells, error[:80].replace("|", "/")])
         records.append(rec)
     caption = f"{len(runs)} runs" + (f"; common overrides: {' '.join(sorted(common))}" if common else "") + "."
     return Table("Sweep", caption, header, rows, records)
