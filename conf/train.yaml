@@ -1,6 +1,6 @@
 # Root config of `python -m handpose.train`. Every group below is one concern; an experiment is a small diff
 # (`+experiment=NAME`, files in experiment/). Stages listed in `stages` run in order, each initialised from the
-# previous stage's best checkpoint (or from `init_from` for the first one).
+# previous stage's selected checkpoint (stage.<name>.select: best or last; or `init_from` for the first one).
 defaults:
   - _self_
   - paths: default
@@ -20,8 +20,8 @@ defaults:
   - budget: cpu         # size: cpu (the embedded default) | paper (ResNet-50, 224 px, 100 epochs, MANO) | smoke
 
 # Names the run's folder (outputs/<task_name>/runs/<time>): the experiments given on the command line joined by
-# "+", with "@<budget>" when the budget is not cpu (e.g. smoke+table3/fc_critic, table3/fc_critic@paper); "train"
-# without experiments. Set it to name runs yourself.
+# "+", with "@<budget>" when budget= is on the command line (e.g. smoke+table3/fc_critic, table3/fc_critic@paper);
+# "train" without experiments. Set it to name runs yourself.
 task_name: ${handpose_task:}
 # The sweep definitions of the project's top-level sweeps/ folder (`+sweep=lambda_grid`), found from any directory.
 hydra:
@@ -39,8 +39,8 @@ seed: 42
 # share a stage (e.g. Table 3's FC and GCN rows share stage I) then train it once. The index lives under
 # ${paths.log_dir}/.stage_index; a reused stage's folder says where its checkpoint came from.
 reuse_stages: false
-# What a finished stage keeps: "selected" (the checkpoint tested and handed on, weights only, about 45 MB for
-# ResNet-18; last.ckpt with optimiser state exists only while the stage trains, for resume_from) or "all"
+# What a finished stage keeps: "selected" (the checkpoint tested and handed on, weights only, 49-55 MB per stage
+# for ResNet-18; last.ckpt with optimiser state exists only while the stage trains, for resume_from) or "all"
 # (best.ckpt and last.ckpt with optimiser state).
 keep_checkpoints: selected
 # Extra test sets, {name: data config}: every stage is also tested on each (e.g. table1/dexter_object adds
