@@ -161,7 +161,7 @@ def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | N
             if "WandbLogger" in lg_cfg._target_:
                 overrides["name"] = f"{name}-{stage_dir.parent.name}"
             loggers.append(hydra.utils.instantiate(lg_cfg, **overrides, _convert_="all"))
-    trainer_cfg = OmegaConf.merge(OmegaConf.to_container(cfg.trainer), stage_cfg.get("trainer") or {})
+    trainer_cfg = _stage_trainer_cfg(cfg, name)
     if stage_cfg.get("max_batches"):
         # global_step counts optimiser steps; a stage with several optimisers takes more than one per batch.
         per_batch = getattr(module, "optimizer_steps_per_batch", lambda *_: 1)(module.hparams.get("n_critic", 1))
@@ -237,10 +237,15 @@ def _reuse_stage(cfg: DictConfig, name: str, found: dict[str, Any], stage_dir: P
     return row, module
 
 
+def _stage_trainer_cfg(cfg: DictConfig, name: str) -> DictConfig:
+    """The trainer config of stage ``name``: ``trainer`` with the stage's own ``stage.<name>.trainer`` merged on."""
+    return OmegaConf.merge(OmegaConf.to_container(cfg.trainer), cfg.stage[name].get("trainer") or {})
+
+
 def _test_trainer(cfg: DictConfig, name: str, stage_dir: Path) -> Any:
     """A trainer for testing only (no loggers, no callbacks) with the stage's device and precision settings."""
-    trainer_cfg = OmegaConf.merge(OmegaConf.to_container(cfg.trainer), cfg.stage[name].get("trainer") or {})
-    return hydra.utils.instantiate(trainer_cfg, logger=False, callbacks=[], default_root_dir=str(stage_dir), _convert_="all")
+    return hydra.utils.instantiate(_stage_trainer_cfg(cfg, name), logger=False, callbacks=[], default_root_dir=str(stage_dir),
+                                   _convert_="all")  # fmt: skip
 
 
 def _with_splits(datamodule: Any) -> Any:
