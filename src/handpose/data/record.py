@@ -7,12 +7,13 @@ from typing import Any
 
 import numpy as np
 
+from handpose.errors import HandposeError
 from handpose.hand.skeleton import NUM_JOINTS
 
 SPLITS = ("train", "val", "test")
 
 
-class DatasetError(ValueError):
+class DatasetError(HandposeError, ValueError):
     """A dataset on disk is missing, incomplete or not in the expected format (the message says what to do)."""
 
 

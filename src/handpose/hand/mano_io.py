@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from handpose.errors import HandposeError
+
 #: Keys every MANO-format model must provide, with their expected shapes (V = vertex count, free).
 REQUIRED_KEYS: dict[str, str] = {
     "v_template": "(V, 3) rest vertices, metres",
@@ -31,7 +33,7 @@ REQUIRED_KEYS: dict[str, str] = {
 }
 
 
-class HandModelFileError(ValueError):
+class HandModelFileError(HandposeError, ValueError):
     """A hand-model file is missing, unreadable or lacks a required key."""
 
 

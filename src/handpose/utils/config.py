@@ -8,6 +8,8 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from handpose.errors import ConfigError
+
 #: The checkout the package runs from (``src/handpose/utils/config.py`` → repository root).
 PROJECT_ROOT = Path(__file__).resolve().parents[3]
 CONFIG_DIR = PROJECT_ROOT / "conf"
@@ -58,7 +60,7 @@ MANO_DOWNLOAD_URL = "https://mano.is.tue.mpg.de"
 MANO_EXAMPLE_PATH = "/path/to/mano_v1_2/models/MANO_RIGHT.pkl"
 
 
-class HandModelConfigError(ValueError):
+class HandModelConfigError(ConfigError):
     """The composed config asks for the official MANO model (``hand_model.source=mano``) but gives no usable file."""
 
 
