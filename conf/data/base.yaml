@@ -32,3 +32,5 @@ thresholds_2d: null   # 2D PCK grid in px; null = 0-30 px
 # Joints counted in the error: annotated (all annotated joints) or visible (only visible ones, e.g. RHD's protocol);
 # the annotated joints always drive the alignment (root, scale bone, Procrustes fit).
 eval_count: annotated
+# Fixes the training order and augmentation of every epoch (exactly resumable runs): the run's seed.
+seed: ${oc.select:seed,null}

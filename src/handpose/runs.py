@@ -20,6 +20,8 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from handpose.utils.io import atomic_write_json
+
 log = logging.getLogger(__name__)
 
 #: ``summary.json`` ``status`` values.
@@ -38,10 +40,7 @@ def write_summary(out_dir: str | Path, summary: dict[str, Any]) -> Path:
     path = Path(out_dir) / "summary.json"
     if not is_rank_zero():
         return path
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(summary, indent=2, default=float))
-    os.replace(tmp, path)
-    return path
+    return atomic_write_json(path, summary)
 
 
 def read_summary(run_dir: str | Path) -> dict[str, Any]:
@@ -154,6 +153,4 @@ class StageStore:
             return
         self.root.mkdir(parents=True, exist_ok=True)
         entry = {"row": {k: v for k, v in row.items() if k != "minutes"}, "stage_dir": str(Path(stage_dir).resolve())}
-        tmp = self.root / f".{key}.{os.getpid()}.tmp"
-        tmp.write_text(json.dumps(entry, indent=2))
-        os.replace(tmp, self.root / f"{key}.json")
+        atomic_write_json(self.root / f"{key}.json", entry)

@@ -15,6 +15,7 @@ from handpose.data.image_io import load_image
 from handpose.data.record import DatasetError, HandRecord
 from handpose.data.registry import read_records
 from handpose.data.sample import AugmentConfig, SampleBuilder
+from handpose.data.sampler import EpochSeededSampler, SeededSamples
 
 log = logging.getLogger(__name__)
 
@@ -37,8 +38,9 @@ class UnpaddedDistributedSampler(DistributedSampler):
 
 
 class HandDataset(Dataset):
-    """Records + the shared sample builder. Augmentation randomness comes from torch's per-worker RNG, so it is
-    reproducible under ``seed_everything(workers=True)`` and differs between epochs and workers."""
+    """Records + the shared sample builder. Indexed directly (evaluation) it builds un-augmented samples in a fixed
+    way; the training loader reads it through :class:`~handpose.data.sampler.SeededSamples`, which gives every
+    sample its augmentation generator from ``(seed, epoch, index)``."""
 
     def __init__(self, records: list[HandRecord], builder: SampleBuilder, augment: bool) -> None:
         self.records, self.builder, self.augment = records, builder, augment
@@ -46,13 +48,17 @@ class HandDataset(Dataset):
     def __len__(self) -> int:
         return len(self.records)
 
-    def __getitem__(self, index: int) -> dict[str, Any]:
+    def sample(self, index: int, rng: np.random.Generator | None) -> dict[str, Any]:
+        """Sample ``index`` built with ``rng`` (used only when this dataset augments)."""
         record = self.records[index]
         image = load_image(record.image_path)
-        rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,)).item())) if self.augment else None
-        sample = self.builder(record, image, rng)
+        sample = self.builder(record, image, rng if self.augment else None)
         sample["index"] = index
         return sample
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,)).item())) if self.augment else None
+        return self.sample(index, rng)
 
 
 class HandDataModule(L.LightningDataModule):
@@ -74,6 +80,8 @@ class HandDataModule(L.LightningDataModule):
         eval_count: which annotated joints the evaluation counts: ``"annotated"`` (all) or ``"visible"`` (only the
             visible ones, RHD's standard protocol); the annotated joints always drive the alignment.
         num_samples: for ``synthetic``: ``{"train": N, "val": N, "test": N}``.
+        seed: fixes the training order and augmentation per epoch (:mod:`handpose.data.sampler`); ``None`` takes
+            torch's initial seed (the run's ``seed`` after ``seed_everything``).
     """
 
     def __init__(
@@ -99,6 +107,7 @@ class HandDataModule(L.LightningDataModule):
         thresholds_2d: list[float] | str | None = None,
         pin_memory: bool = False,
         eval_count: str = "annotated",
+        seed: int | None = None,
     ) -> None:
         super().__init__()
         if eval_count not in ("annotated", "visible"):
@@ -175,16 +184,20 @@ class HandDataModule(L.LightningDataModule):
         hp = self.hparams
         batch = hp.batch_size if role == "train" else (hp.eval_batch_size or hp.batch_size)
         distributed = dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1
-        sampler = UnpaddedDistributedSampler(self.datasets[role]) if distributed and role != "train" else None
+        dataset = self.datasets[role]
+        sampler: Any = UnpaddedDistributedSampler(dataset) if distributed and role != "train" else None
+        if role == "train":
+            # order and augmentation from (seed, epoch, index): an exactly resumable epoch (handpose.data.sampler)
+            seed = int(hp.seed) if hp.seed is not None else torch.initial_seed()
+            dataset, sampler = SeededSamples(dataset, seed), EpochSeededSampler(len(dataset), seed, shuffle=shuffle)
         return DataLoader(
-            self.datasets[role],
+            dataset,
             batch_size=batch,
-            shuffle=shuffle and sampler is None,
             sampler=sampler,
             num_workers=hp.num_workers,
             persistent_workers=hp.num_workers > 0,
             pin_memory=hp.pin_memory,
-            drop_last=role == "train" and len(self.datasets[role]) > batch,
+            drop_last=role == "train" and len(dataset) > batch,
         )
 
     def train_dataloader(self) -> DataLoader:

@@ -1,0 +1,79 @@
+"""Training order and augmentation randomness as a function of (seed, epoch, index) only.
+
+A killed run resumed from its last checkpoint must see the same batches with the same augmentations as an
+uninterrupted one. Torch's default ``RandomSampler`` draws its permutation from the global RNG and the augmentation
+draws come from each data-loader worker's RNG, whose state lives in worker processes that a checkpoint cannot hold
+(persistent workers carry it across epochs). Here the sampler, which lives in the main process, derives the epoch's
+permutation from ``(seed, epoch)`` and hands every sample its own seed ``(seed, epoch, index)``; Lightning calls
+:meth:`EpochSeededSampler.set_epoch` with the epoch it restores, so order and augmentation follow from the epoch
+alone, whatever the number of workers.
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import ConcatDataset, Dataset, Sampler
+
+
+def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
+    """The augmentation generator of sample ``index`` in ``epoch`` of a run seeded ``seed``."""
+    return np.random.default_rng([int(seed) & 0xFFFFFFFF, int(epoch), int(index)])
+
+
+class EpochSeededSampler(Sampler[tuple[int, int]]):
+    """Yields ``(index, epoch)`` in a permutation fixed by ``(seed, epoch)``.
+
+    Lightning calls :meth:`set_epoch` before every training epoch (and with the restored epoch on resume). Without a
+    ``set_epoch`` call (a plain PyTorch loop) every new iteration moves on to the next epoch.
+    """
+
+    def __init__(self, num_samples: int, seed: int, shuffle: bool = True) -> None:
+        self.num_samples, self.seed, self.shuffle = int(num_samples), int(seed), shuffle
+        self.epoch = 0
+        self._epoch_given = False
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch, self._epoch_given = int(epoch), True
+
+    def __len__(self) -> int:
+        return self.num_samples
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        epoch = self.epoch
+        if self.shuffle:
+            g = torch.Generator().manual_seed((self.seed * 1_000_003 + epoch) & 0x7FFFFFFFFFFFFFFF)
+            order = torch.randperm(self.num_samples, generator=g).tolist()
+        else:
+            order = list(range(self.num_samples))
+        if not self._epoch_given:
+            self.epoch += 1
+        self._epoch_given = False
+        return iter([(i, epoch) for i in order])
+
+
+class SeededSamples(Dataset):
+    """Wraps a :class:`~handpose.data.datamodule.HandDataset` (or a ``ConcatDataset`` of them) so it is indexed by the
+    ``(index, epoch)`` keys of :class:`EpochSeededSampler`; each sample is built with :func:`sample_rng`."""
+
+    def __init__(self, dataset: Dataset, seed: int) -> None:
+        self.dataset, self.seed = dataset, int(seed)
+
+    def __len__(self) -> int:
+        return len(self.dataset)  # type: ignore[arg-type]
+
+    def __getitem__(self, key: tuple[int, int] | int) -> dict[str, Any]:
+        index, epoch = key if isinstance(key, (tuple, list)) else (int(key), 0)
+        rng = sample_rng(self.seed, epoch, index)
+        part, local = self.dataset, index
+        if isinstance(part, ConcatDataset):
+            k = bisect.bisect_right(part.cumulative_sizes, index)
+            local = index - (part.cumulative_sizes[k - 1] if k else 0)
+            part = part.datasets[k]
+        sample = part.sample(local, rng)  # type: ignore[attr-defined]
+        sample["index"] = index
+        return sample
