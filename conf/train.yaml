@@ -31,8 +31,14 @@ hydra:
 stages: [prior, generator, adversarial]
 # Checkpoint to initialise the first stage from (e.g. a stage-I best.ckpt when running `stages=[generator]`).
 init_from: null
-# Resume an interrupted stage from its own checkpoint (`RUN/<stage>/checkpoints/last.ckpt`); single-stage runs only.
-resume_from: null
+# Continue a killed or failed run where it stopped: `python -m handpose.train resume=RUN` (RUN = the run's folder).
+# The run's own config (RUN/.hydra/config.yaml), into the same folder: finished stages are kept, the interrupted one
+# continues from its last.ckpt (optimisers, loops and generator states: bit-exact on deterministic settings), then
+# the remaining stages. No other overrides with it.
+resume: null
+# Print everything (progress bars, Lightning's info lines, per-stage test tables, tracebacks); default: one line
+# per epoch and the summary table.
+verbose: false
 seed: 42
 # Reuse a stage that an earlier run trained with the same settings: same stage config, data, trainer, seed, the same
 # chain of earlier stages and the same code (git commit and uncommitted changes). Rows of the paper's tables that
@@ -40,7 +46,7 @@ seed: 42
 # ${paths.log_dir}/.stage_index; a reused stage's folder says where its checkpoint came from.
 reuse_stages: false
 # What a finished stage keeps: "selected" (the checkpoint tested and handed on, weights only, 49-55 MB per stage
-# for ResNet-18; last.ckpt with optimiser state exists only while the stage trains, for resume_from) or "all"
+# for ResNet-18; last.ckpt with optimiser state exists only while the stage trains, for resume=RUN) or "all"
 # (best.ckpt and last.ckpt with optimiser state).
 keep_checkpoints: selected
 # Extra test sets, {name: data config}: every stage is also tested on each (e.g. table1/dexter_object adds

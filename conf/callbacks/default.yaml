@@ -8,12 +8,18 @@ model_checkpoint:
   save_weights_only: true
   save_last: false
   auto_insert_metric_name: false
-# last.ckpt: the full training state after every epoch (optimiser, schedules, loops) for resume_from; a finished
+  enable_version_counter: false   # a resumed stage overwrites its best.ckpt, never best-v1.ckpt
+# last.ckpt: the full training state after every epoch (optimiser, schedules, loops) for resume=RUN; a finished
 # stage deletes it or keeps its weights only (keep_checkpoints=selected), or keeps it whole (keep_checkpoints=all).
+# (Written as the newest of a top-1 without monitor: Lightning >= 2.6 writes save_last=true files only beside a
+# top-k save, i.e. never per epoch with save_top_k=0.)
 last_checkpoint:
   _target_: lightning.pytorch.callbacks.ModelCheckpoint
-  save_top_k: 0
-  save_last: true
+  filename: last
+  monitor: null
+  save_top_k: 1
+  save_last: false
+  enable_version_counter: false
 progress_bar:
   _target_: lightning.pytorch.callbacks.RichProgressBar
 lr_monitor:

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sys
 import time
 import traceback
@@ -23,10 +24,12 @@ from typing import Any
 import hydra
 import lightning as L
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf, open_dict
 
 from handpose.runs import StageStore, command_line_overrides, is_rank_zero, read_summary, stage_key, write_summary
-from handpose.utils.config import HandModelConfigError, check_hand_model, register_resolvers
+from handpose.utils.io import atomic_write_json, atomic_write_text
+from handpose.errors import USER_ERROR_EXIT, ConfigError, HandposeError
+from handpose.utils.config import check_hand_model, register_resolvers
 
 log = logging.getLogger("handpose.train")
 register_resolvers()
@@ -82,10 +85,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     keep = cfg.get("keep_checkpoints", "selected")
     if keep not in KEEP:
         raise ValueError(f"keep_checkpoints must be one of {KEEP}; got {keep!r}")
-    if cfg.resume_from and len(cfg.stages) != 1:
-        raise ValueError("resume_from resumes one stage: also set stages=[<that stage>]")
     out_dir = Path(cfg.paths.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    resuming = bool(cfg.get("resume"))
+    previous = read_summary(out_dir) if resuming and (out_dir / "summary.json").is_file() else None
     summary: dict[str, Any] = {
         "status": "running",
         "task_name": str(cfg.task_name),
@@ -97,19 +100,31 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "mean_pose_baseline_test_epe": None,
         "output_dir": str(out_dir),
     }
+    done: dict[str, dict[str, Any]] = {}
+    if previous is not None:
+        # the killed run's own record: its finished stages stay as they are, the rest is done now
+        summary.update({k: previous[k] for k in ("overrides", "extra_tests", "mean_pose_baseline_test_epe") if k in previous})
+        summary["resumed"] = [*previous.get("resumed", []), time.strftime("%Y-%m-%dT%H:%M:%S")]
+        done = {r["stage"]: r for r in previous.get("stages", [])}
     write_summary(out_dir, summary)
 
     datamodule = hydra.utils.instantiate(cfg.data, _convert_="all")
     extra_data = {n: hydra.utils.instantiate(c, _convert_="all") for n, c in (cfg.get("test_data") or {}).items()}
-    store = StageStore(Path(cfg.paths.log_dir) / ".stage_index") if cfg.get("reuse_stages") and not cfg.resume_from else None
+    store = StageStore(Path(cfg.paths.log_dir) / ".stage_index") if cfg.get("reuse_stages") else None
     init_from, parent_key = cfg.init_from, None
     for name in cfg.stages:
         # Every stage starts from the run's seed, so its result does not depend on whether the stages before it were
-        # trained in this process or reused.
-        L.seed_everything(cfg.seed, workers=True)
+        # trained in this process, reused or resumed.
+        L.seed_everything(cfg.seed, workers=True, verbose=False)
         key = stage_key(cfg, name, parent_key, init_from) if store else None
-        found = store.find(key) if store else None
         stage_dir = out_dir / name
+        if name in done:  # finished before the run was killed
+            log.info("stage %s: finished before the interruption (%s)", name, done[name]["checkpoint"])
+            summary["stages"].append(done[name])
+            if getattr(hydra.utils.get_class(cfg.stage[name].module._target_), "initialises_next_stage", True):
+                init_from, parent_key = done[name]["checkpoint"] or init_from, key
+            continue
+        found = store.find(key) if store else None
         if found:
             row, module = _reuse_stage(cfg, name, found, stage_dir)
         else:
@@ -120,9 +135,10 @@ def run(cfg: DictConfig) -> dict[str, Any]:
             # a trainer without loggers: the other dataset's hyper-parameters (protocols) differ from the model's
             trainer = _test_trainer(cfg, name, stage_dir)
             for data_name, extra in extra_data.items():
-                trainer.test(module, datamodule=extra, ckpt_path=row["checkpoint"] or None, weights_only=True)
+                trainer.test(module, datamodule=extra, ckpt_path=row["checkpoint"] or None, weights_only=True,
+                             verbose=bool(cfg.get("verbose")))  # fmt: skip
                 results = module.test_results
-                (stage_dir / f"test_results_{data_name}.json").write_text(json.dumps(results, indent=2))
+                atomic_write_json(stage_dir / f"test_results_{data_name}.json", results)
                 head = results[module.headline]
                 summary["extra_tests"].setdefault(data_name, {"protocol": module.headline, "stages": {}})
                 summary["extra_tests"][data_name]["stages"][name] = {"test_epe": head["epe_mean"], "test_auc": head["auc"]}
@@ -140,72 +156,188 @@ def run(cfg: DictConfig) -> dict[str, Any]:
 
 
 def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | None, stage_dir: Path, keep: str) -> tuple[dict[str, Any], Any]:
-    """Fit one stage, keep its checkpoints by ``keep_checkpoints`` and test the selected one."""
+    """Fit one stage, keep its checkpoints by ``keep_checkpoints`` and test the selected one.
+
+    Resumable at every point (``resume=RUN``): a stage killed while fitting continues from its ``last.ckpt`` (the full
+    training state after its last finished epoch, generator states included); one killed after fitting
+    (``fit_done.json`` written) goes straight on to its checkpoint clean-up and test.
+    """
     stage_cfg = cfg.stage[name]
     select = stage_cfg.get("select", "best")
+    verbose = bool(cfg.get("verbose"))
     started = time.time()
     module = hydra.utils.instantiate(stage_cfg.module, _convert_="all")
-    if init_from and not cfg.resume_from:
-        module.load_weights_from(str(init_from))
+    ckpt_dir = stage_dir / "checkpoints"
+    last = ckpt_dir / "last.ckpt"
+    fit_done = _read_json(stage_dir / FIT_DONE) if cfg.get("resume") else None
+    if fit_done is None:
+        resume_ckpt = str(last) if cfg.get("resume") and _is_training_state(last) else None
+        if resume_ckpt is None and init_from:
+            module.load_weights_from(str(init_from))
+        trainer, best_cb, loggers = _fit_trainer(cfg, name, module, stage_dir, resume_ckpt)
+        log.info("stage %s: %s%s", name, getattr(module, "description", None) or module.prior.hand_model.description,
+                 f" (resumed from {resume_ckpt})" if resume_ckpt else "")  # fmt: skip
+        history = _set_metrics_aside(stage_dir, resume_ckpt) if resume_ckpt else None
+        trainer.fit(module, datamodule=datamodule, ckpt_path=resume_ckpt)
+        if history is not None:
+            _merge_metrics(history, stage_dir)
+        best = best_cb.best_model_path if best_cb is not None else ""
+        best_score = float(best_cb.best_model_score) if best_cb is not None and best_cb.best_model_score is not None else None
+        if select == "last" or not best:
+            # The weights after the final optimiser step, whatever the callbacks last wrote (a step budget can end
+            # after the last validation); where ModelCheckpoint keeps its last.ckpt.
+            if last.is_symlink() and trainer.is_global_zero:  # ModelCheckpoint(save_last="link"): never write through
+                last.unlink()
+            trainer.save_checkpoint(last, weights_only=keep == "selected")
+            chosen = str(last)
+        else:
+            chosen = best
+        _finish_wandb(loggers)
+        fit_done = {"best": best, "best_val_epe": best_score, "checkpoint": chosen}
+        if trainer.is_global_zero:
+            atomic_write_json(stage_dir / FIT_DONE, fit_done)
+    else:
+        log.info("stage %s: fitted before the interruption; testing %s", name, fit_done["checkpoint"])
+    best, chosen = fit_done["best"], fit_done["checkpoint"]
+    if keep == "selected" and is_rank_zero():
+        # Nothing twice: the selected weights stay (the next stage's initialisation, evaluation, export); the
+        # optimiser state in last.ckpt is only needed to resume a stage that has not finished.
+        for path in (Path(best) if best else None, last):
+            if path is not None and str(path) != chosen and path.exists():
+                path.unlink()
+    row: dict[str, Any] = {"stage": name, "best_val_epe": fit_done["best_val_epe"], "select": select, "checkpoint": chosen}
+    if cfg.test:
+        _test_trainer(cfg, name, stage_dir).test(module, datamodule=datamodule, ckpt_path=chosen or None,
+                                                 weights_only=True, verbose=verbose)  # fmt: skip
+        results = module.test_results
+        atomic_write_json(stage_dir / "test_results.json", results)
+        row.update(_test_row(results, module.headline))
+    _write_eval_config(cfg, module, stage_dir, chosen)
+    row["minutes"] = (time.time() - started) / 60.0
+    return row, module
+
+
+#: Written when a stage's fit has finished (its selected checkpoint, best score): a resumed run does not fit it again.
+FIT_DONE = "fit_done.json"
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+
+
+def _is_training_state(path: Path) -> bool:
+    """Whether ``path`` is a full Lightning checkpoint (loops and optimisers: resumable), not weights only."""
+    if not path.is_file():
+        return False
+    import torch
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except Exception as e:  # AtomicCheckpointIO never leaves half a file: this one was written another way
+        log.warning("%s is unreadable (%s: %s); the stage starts over", path, type(e).__name__, e)
+        return False
+    return "optimizer_states" in ckpt and "loops" in ckpt
+
+
+def _fit_trainer(cfg: DictConfig, name: str, module: Any, stage_dir: Path, resume_ckpt: str | None) -> tuple[Any, Any, list[Any]]:
+    """The stage's trainer with its callbacks (checkpoints in ``stage_dir/checkpoints``) and loggers."""
+    from handpose.callbacks import AtomicCheckpointIO, EpochLine, RNGState
+
+    stage_cfg = cfg.stage[name]
+    verbose = bool(cfg.get("verbose"))
     callbacks = _instantiate_group(cfg.callbacks)
+    loggers = []
+    for lg_cfg in (cfg.logger or {}).values():
+        if lg_cfg and "_target_" in lg_cfg:
+            overrides: dict[str, Any] = {"save_dir": str(stage_dir)}
+            if "CSVLogger" in lg_cfg._target_:
+                overrides["version"] = 0  # one history per stage, continued by a resumed run
+            if "WandbLogger" in lg_cfg._target_:
+                overrides["name"] = f"{name}-{stage_dir.parent.name}"
+                if not verbose:
+                    overrides["settings"] = _quiet_wandb_settings()
+            loggers.append(hydra.utils.instantiate(lg_cfg, **overrides, _convert_="all"))
+    if not loggers:
+        callbacks.pop("lr_monitor", None)  # LearningRateMonitor needs a logger (logger=none)
+    if not verbose:
+        callbacks.pop("progress_bar", None)
     best_cb = callbacks.get("model_checkpoint")
     for cb in callbacks.values():
         if isinstance(cb, L.pytorch.callbacks.ModelCheckpoint):
             cb.dirpath = str(stage_dir / "checkpoints")
     if best_cb is not None:
         best_cb.monitor = stage_cfg.monitor
-    loggers = []
-    for lg_cfg in (cfg.logger or {}).values():
-        if lg_cfg and "_target_" in lg_cfg:
-            overrides = {"save_dir": str(stage_dir)}
-            if "WandbLogger" in lg_cfg._target_:
-                overrides["name"] = f"{name}-{stage_dir.parent.name}"
-            loggers.append(hydra.utils.instantiate(lg_cfg, **overrides, _convert_="all"))
     trainer_cfg = _stage_trainer_cfg(cfg, name)
     if stage_cfg.get("max_batches"):
         # global_step counts optimiser steps; a stage with several optimisers takes more than one per batch.
         per_batch = getattr(module, "optimizer_steps_per_batch", lambda *_: 1)(module.hparams.get("n_critic", 1))
         trainer_cfg.max_steps = int(stage_cfg.max_batches) * per_batch
         trainer_cfg.max_epochs = -1
+    if not verbose:
+        trainer_cfg.enable_progress_bar = False
+        trainer_cfg.enable_model_summary = False
     trainer = hydra.utils.instantiate(
-        trainer_cfg, callbacks=list(callbacks.values()), logger=loggers or False, default_root_dir=str(stage_dir),
-        _convert_="all",
+        trainer_cfg, callbacks=[EpochLine(name), RNGState(), *callbacks.values()], logger=loggers or False,
+        default_root_dir=str(stage_dir), plugins=[AtomicCheckpointIO()], _convert_="all",
     )  # fmt: skip
-    log.info("stage %s: %s", name, getattr(module, "description", None) or module.prior.hand_model.description)
-    trainer.fit(module, datamodule=datamodule, ckpt_path=cfg.resume_from)
-    ckpt_dir = stage_dir / "checkpoints"
-    best = best_cb.best_model_path if best_cb is not None else ""
-    last = ckpt_dir / "last.ckpt"
-    if select == "last" or not best:
-        # The weights after the final optimiser step, whatever the callbacks last wrote (a step budget can end after
-        # the last validation); where ModelCheckpoint keeps its last.ckpt.
-        if last.is_symlink() and trainer.is_global_zero:  # ModelCheckpoint(save_last="link"): never write through
-            last.unlink()
-        trainer.save_checkpoint(last, weights_only=keep == "selected")
-        chosen = str(last)
-    else:
-        chosen = best
-    if keep == "selected" and trainer.is_global_zero:
-        # Nothing twice: the selected weights stay (the next stage's initialisation, evaluation, export); the
-        # optimiser state in last.ckpt is only needed to resume a stage that has not finished.
-        for path in (Path(best) if best else None, last):
-            if path is not None and str(path) != chosen and path.exists():
-                path.unlink()
-    row: dict[str, Any] = {
-        "stage": name,
-        "best_val_epe": float(best_cb.best_model_score) if best_cb is not None and best_cb.best_model_score is not None else None,
-        "select": select,
-        "checkpoint": chosen,
-    }
-    if cfg.test:
-        trainer.test(module, datamodule=datamodule, ckpt_path=chosen or None, weights_only=True)
-        results = module.test_results
-        (stage_dir / "test_results.json").write_text(json.dumps(results, indent=2))
-        row.update(_test_row(results, module.headline))
-    _write_eval_config(cfg, module, stage_dir, chosen)
-    row["minutes"] = (time.time() - started) / 60.0
-    _finish_wandb(loggers)
-    return row, module
+    return trainer, best_cb, loggers
+
+
+def _quiet_wandb_settings() -> Any:
+    import wandb
+
+    return wandb.Settings(silent=True, disable_git=True, console="off")
+
+
+def _set_metrics_aside(stage_dir: Path, resume_ckpt: str) -> Path | None:
+    """Before a resumed fit (CSVLogger would delete it): move the stage's ``metrics.csv`` aside, keeping the rows of
+    the epochs the checkpoint holds (a killed epoch's rows are logged again by the resumed one)."""
+    import csv
+
+    import torch
+
+    metrics = stage_dir / "csv" / "version_0" / "metrics.csv"
+    if not metrics.is_file():
+        return None
+    epoch = int(torch.load(resume_ckpt, map_location="cpu", weights_only=True, mmap=True)["epoch"])
+    with metrics.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        fields, rows = list(reader.fieldnames or []), list(reader)
+    kept = [r for r in rows if not r.get("epoch") or float(r["epoch"]) <= epoch]
+    aside = metrics.with_name("metrics.before_resume.csv")
+    _write_csv(aside, fields, kept)
+    metrics.unlink()
+    return aside
+
+
+def _merge_metrics(aside: Path, stage_dir: Path) -> None:
+    """One ``metrics.csv`` again: the rows before the interruption, then the resumed fit's."""
+    import csv
+
+    metrics = aside.with_name("metrics.csv")
+    parts = []
+    for path in (aside, metrics):
+        if path.is_file():
+            with path.open(newline="") as fh:
+                reader = csv.DictReader(fh)
+                parts.append((list(reader.fieldnames or []), list(reader)))
+    fields = sorted({f for fs, _ in parts for f in fs})
+    _write_csv(metrics, fields, [r for _, rows in parts for r in rows])
+    aside.unlink()
+
+
+def _write_csv(path: Path, fields: list[str], rows: list[dict[str, Any]]) -> None:
+    import csv
+    import io
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=fields)
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic_write_text(path, buf.getvalue())
 
 
 def _test_row(results: dict[str, Any], headline: str) -> dict[str, Any]:
@@ -230,8 +362,8 @@ def _reuse_stage(cfg: DictConfig, name: str, found: dict[str, Any], stage_dir: P
     if cfg.test:
         results_file = source / "test_results.json"
         if results_file.is_file():
-            (stage_dir / "test_results.json").write_text(results_file.read_text())
-    (stage_dir / "reused_from.json").write_text(json.dumps({"stage_dir": str(source), "checkpoint": row["checkpoint"]}, indent=2))
+            atomic_write_text(stage_dir / "test_results.json", results_file.read_text())
+    atomic_write_json(stage_dir / "reused_from.json", {"stage_dir": str(source), "checkpoint": row["checkpoint"]})
     _write_eval_config(cfg, module, stage_dir, row["checkpoint"])
     log.info("stage %s: reused from %s (same settings and code; reuse_stages=false retrains)", name, source)
     return row, module
@@ -244,8 +376,11 @@ def _stage_trainer_cfg(cfg: DictConfig, name: str) -> DictConfig:
 
 def _test_trainer(cfg: DictConfig, name: str, stage_dir: Path) -> Any:
     """A trainer for testing only (no loggers, no callbacks) with the stage's device and precision settings."""
-    return hydra.utils.instantiate(_stage_trainer_cfg(cfg, name), logger=False, callbacks=[], default_root_dir=str(stage_dir),
-                                   _convert_="all")  # fmt: skip
+    trainer_cfg = _stage_trainer_cfg(cfg, name)
+    if not cfg.get("verbose"):
+        trainer_cfg.enable_progress_bar = False
+        trainer_cfg.enable_model_summary = False
+    return hydra.utils.instantiate(trainer_cfg, logger=False, callbacks=[], default_root_dir=str(stage_dir), _convert_="all")
 
 
 def _with_splits(datamodule: Any) -> Any:
@@ -272,7 +407,7 @@ def _write_eval_config(cfg: DictConfig, module: Any, stage_dir: Path, best: str)
         + yaml.safe_dump({"seed_everything": int(cfg.seed), "trainer": trainer, "model": model, "data": data,
                           "out_dir": str(stage_dir / "eval")}, sort_keys=False)  # fmt: skip
     )
-    (stage_dir / "eval.yaml").write_text(text)
+    atomic_write_text(stage_dir / "eval.yaml", text)
 
 
 def _finish_wandb(loggers: list[Any]) -> None:
@@ -283,14 +418,19 @@ def _finish_wandb(loggers: list[Any]) -> None:
         wandb.finish()
 
 
+#: Short column names of the summary table's protocols (the console table fits 100 columns; summary.json has all).
+SHORT = {"root_relative": "root-rel", "root_scale": "scaled", "procrustes": "PA", "pixel2d": "2D px", "tips": "tips"}
+
+
 def _print_summary(summary: dict[str, Any]) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title="handpose: test metrics per stage (EPE in mm for 3D protocols, px for pixel2d)")
     protocols = sorted({p for r in summary["stages"] for p in r.get("protocols", {})})
-    cols = ["stage", "best val EPE", "test EPE", "test AUC", "test EPE of its prior", *[f"EPE {p}" for p in protocols], "minutes"]
-    for col in cols:
+    headline = next((r.get("protocol") for r in summary["stages"] if r.get("protocol")), None)
+    others = [p for p in protocols if p != headline]
+    table = Table(title=f"test EPE per stage (mm; 2D in px) - headline: {headline}", title_justify="left")
+    for col in ["stage", "val", "test", "AUC", "prior", *[SHORT.get(p, p) for p in others], "min"]:
         table.add_column(col, justify="right")
 
     def fmt(x: Any, digits: int = 2) -> str:
@@ -299,12 +439,13 @@ def _print_summary(summary: dict[str, Any]) -> None:
     for r in summary["stages"]:
         table.add_row(
             r["stage"], fmt(r["best_val_epe"]), fmt(r.get("test_epe")), fmt(r.get("test_auc"), 3), fmt(r.get("test_epe_prior")),
-            *[fmt(r.get("protocols", {}).get(p)) for p in protocols], fmt(r["minutes"], 1),
+            *[fmt(r.get("protocols", {}).get(p)) for p in others], fmt(r["minutes"], 1),
         )  # fmt: skip
     if summary.get("mean_pose_baseline_test_epe") is not None:
-        table.add_row("mean-pose baseline", "-", fmt(summary["mean_pose_baseline_test_epe"]), *["-"] * (len(protocols) + 3))
-    Console(width=160).print(table)
-    print(f"run folder: {summary['output_dir']}")
+        table.add_row("mean pose", "-", fmt(summary["mean_pose_baseline_test_epe"]), *["-"] * (len(others) + 3))
+    Console(width=100).print(table)
+    print("val: best validation EPE; prior: the stage's own prior; mean pose: always the training mean")
+    print(f"run folder: {summary['output_dir']} (every number in summary.json)")
 
 
 def record_failure(cfg: DictConfig, error: BaseException) -> dict[str, Any]:
@@ -318,7 +459,7 @@ def record_failure(cfg: DictConfig, error: BaseException) -> dict[str, Any]:
     out_dir.mkdir(parents=True, exist_ok=True)
     summary.update(status="failed", error=f"{type(error).__name__}: {error}")
     if is_rank_zero():
-        (out_dir / "error.txt").write_text("".join(traceback.format_exception(error)))
+        atomic_write_text(out_dir / "error.txt", "".join(traceback.format_exception(error)))
     write_summary(out_dir, summary)
     return summary
 
@@ -335,27 +476,99 @@ def _sweeper_target() -> str | None:
         return None
 
 
+def resume_config(cfg: DictConfig) -> DictConfig:
+    """``resume=RUN``: the killed run's own composed config (``RUN/.hydra/config.yaml``), writing into ``RUN``.
+
+    Raises:
+        ConfigError: ``RUN`` is not a run folder, or other overrides were given (a resumed run keeps its settings).
+    """
+    run_dir = Path(str(cfg.resume)).expanduser().resolve()
+    saved_file = run_dir / ".hydra" / "config.yaml"
+    if not saved_file.is_file():
+        raise ConfigError(
+            f"resume={cfg.resume!r}: {saved_file} does not exist; resume takes the folder of a run of python -m "
+            "handpose.train (the one holding summary.json and .hydra/, e.g. outputs/train/runs/<time>)"
+        )
+    extra = [o for o in command_line_overrides() if o.partition("=")[0].lstrip("+~") not in ("resume", "verbose")]
+    if extra:
+        raise ConfigError(
+            f"resume={cfg.resume!r} continues that run with its own settings; drop the other overrides {extra} (to "
+            f"change settings, start a new run, e.g. with init_from=<a stage's checkpoint>)"
+        )
+    saved = OmegaConf.load(saved_file)
+    previous = _read_json(run_dir / "summary.json") or {}
+    with open_dict(saved):
+        saved.paths.output_dir = str(run_dir)
+        saved.task_name = previous.get("task_name") or run_dir.parent.parent.name
+        saved.resume = str(run_dir)
+        saved.verbose = bool(cfg.get("verbose"))
+        saved.pop("resume_from", None)
+    return saved
+
+
+def configure_console(verbose: bool) -> None:
+    """Quiet by default: Lightning's info lines (devices, tips) and known-harmless warnings are dropped; other
+    warnings go through logging (console and ``train.log``) once. ``verbose=true`` keeps everything."""
+    import warnings
+
+    if verbose:
+        return
+    for name in ("lightning.pytorch", "lightning.fabric"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    from lightning.pytorch.utilities.warnings import PossibleUserWarning
+
+    warnings.filterwarnings("ignore", category=PossibleUserWarning)
+    for message in (
+        r".*Experiment logs directory .* exists and is not empty.*",  # a resumed stage continues its own history
+        r".*Checkpoint directory .* exists and is not empty.*",
+        r".*could not find the monitored key.*",  # a step budget that ends between validations
+        r".*is deprecated.*",
+    ):
+        warnings.filterwarnings("ignore", message=message)
+    logging.captureWarnings(True)
+    os.environ.setdefault("WANDB_SILENT", "true")
+
+
 @hydra.main(version_base="1.3", config_path="../../conf", config_name="train")
 def main(cfg: DictConfig) -> float | None:
-    """Run, and return the last stage's best ``val/epe`` (the objective a sweeper minimises).
+    """Run (or ``resume=RUN`` a killed run), and return the last stage's best ``val/epe`` (a sweeper's objective).
 
-    A failing job (a crash, or a diverging stage: a non-finite loss stops it) is recorded in its ``summary.json``
-    (``status: failed``, ``error``) and ``error.txt``. In a basic-sweeper multirun (a grid) the job then returns
-    NaN so the remaining jobs run and the sweep ends normally; elsewhere the error propagates — the Optuna sweeper
-    marks the trial failed and goes on until failures exceed ``hydra.sweeper.max_failure_rate``.
+    A failing job is recorded in its ``summary.json`` (``status: failed``, ``error``) and ``error.txt``. A problem
+    with the input (:class:`~handpose.errors.HandposeError`: a config value, a dataset, a file) prints
+    ``error: <message>`` alone and exits with status 2; a crash prints its one-line reason and where the traceback
+    is, exit status 1 (``verbose=true`` or ``HANDPOSE_VERBOSE=1``: the traceback itself). In a basic-sweeper
+    multirun (a grid) a failed job returns NaN so the remaining jobs run; under other sweepers the error propagates
+    — Optuna marks the trial failed and goes on until failures exceed ``hydra.sweeper.max_failure_rate``.
     """
+    verbose = bool(cfg.get("verbose")) or os.environ.get("HANDPOSE_VERBOSE") == "1"
+    configure_console(verbose)
+    sweeper = _sweeper_target()
+    if cfg.get("resume"):
+        try:
+            if sweeper is not None:
+                raise ConfigError("resume=RUN continues one run; it cannot be part of a multirun (-m)")
+            cfg = resume_config(cfg)
+        except ConfigError as e:  # a wrong resume command: the run itself is left as it is
+            if verbose:
+                raise
+            print(f"error: {e}", file=sys.stderr)
+            sys.exit(USER_ERROR_EXIT)
     try:
         summary = run(cfg)
-    except HandModelConfigError as e:  # a setup error, not a crash: the message alone, no traceback
-        sys.exit(f"error: {e}")
     except Exception as e:
         record_failure(cfg, e)
-        sweeper = _sweeper_target()
         if sweeper is not None and sweeper.endswith("BasicSweeper"):
             log.error("job failed (%s: %s); recorded in %s/summary.json, the sweep goes on", type(e).__name__, e,
                       cfg.paths.output_dir)  # fmt: skip
             return float("nan")
-        raise
+        if sweeper is not None or verbose:
+            raise
+        if isinstance(e, HandposeError):
+            print(f"error: {e}", file=sys.stderr)
+            sys.exit(USER_ERROR_EXIT)
+        print(f"error: {type(e).__name__}: {e}\n(traceback in {Path(cfg.paths.output_dir) / 'error.txt'}; verbose=true "
+              f"prints it; the run resumes with: python -m handpose.train resume={cfg.paths.output_dir})", file=sys.stderr)  # fmt: skip
+        sys.exit(1)
     last = summary["stages"][-1] if summary["stages"] else {}
     return last.get("best_val_epe")
 

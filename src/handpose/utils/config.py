@@ -48,12 +48,28 @@ def task_name() -> str:
     return name
 
 
+def run_dir(resume: str | None, new_dir: str) -> str:
+    """``${handpose_run_dir:${resume},NEW}``: Hydra's run folder — the resumed run's own folder, else ``NEW``."""
+    return str(Path(str(resume)).expanduser().resolve()) if resume else str(new_dir)
+
+
+def hydra_subdir(resume: str | None) -> str:
+    """``${handpose_hydra_subdir:${resume}}``: where Hydra saves the composed config. A resumed run keeps the
+    original ``.hydra/`` (the config it resumes with) and records the resume command in ``.hydra/resume_<time>``."""
+    if not resume:
+        return ".hydra"
+    import time
+
+    return f".hydra/resume_{time.strftime('%Y-%m-%d_%H-%M-%S')}"
+
+
 def register_resolvers() -> None:
-    """Register ``${handpose_root:}`` and ``${handpose_task:}`` (idempotent); call before composing configs."""
-    if not OmegaConf.has_resolver("handpose_root"):
-        OmegaConf.register_new_resolver("handpose_root", lambda: str(PROJECT_ROOT))
-    if not OmegaConf.has_resolver("handpose_task"):
-        OmegaConf.register_new_resolver("handpose_task", task_name)
+    """Register the project's resolvers (idempotent); call before composing configs."""
+    resolvers = {"handpose_root": lambda: str(PROJECT_ROOT), "handpose_task": task_name, "handpose_run_dir": run_dir,
+                 "handpose_hydra_subdir": hydra_subdir}  # fmt: skip
+    for name, fn in resolvers.items():
+        if not OmegaConf.has_resolver(name):
+            OmegaConf.register_new_resolver(name, fn)
 
 
 MANO_DOWNLOAD_URL = "https://mano.is.tue.mpg.de"
