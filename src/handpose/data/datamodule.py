@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from typing import Any
 
 import lightning as L
@@ -116,35 +117,56 @@ class HandDataModule(L.LightningDataModule):
         self.datasets: dict[str, Dataset] = {}
 
     # -- reading -------------------------------------------------------------------------------------------------
-    def _read(self, name: str, root: str, split: str, options: dict[str, Any]) -> list[HandRecord]:
+    def _read(
+        self, name: str, root: str, split: str, options: dict[str, Any], split_key: str = "the split key"
+    ) -> list[HandRecord]:
+        """``read_records`` plus the data module's own settings; ``split_key`` is the config key that chose ``split``
+        (named when the split comes back empty)."""
         if name == "synthetic" and self.hparams.num_samples and split in self.hparams.num_samples:
             options = {"num_samples": int(self.hparams.num_samples[split]), **options}
         records = read_records(name, root, split, **options)
         if not records:
-            raise DatasetError(f"dataset {name!r} at {root!r}: split {split!r} is empty")
+            raise DatasetError(_empty_split_message(name, root, split, options, split_key))
         return records
 
-    def _main_records(self, split: str) -> list[HandRecord]:
+    def _main_records(self, split: str, split_key: str | None = None) -> list[HandRecord]:
         """The configured dataset's ``split``, with its per-split reader options merged in."""
         hp = self.hparams
         options = {**(hp.reader_options or {}), **(hp.split_reader_options or {}).get(split, {})}
-        return self._read(hp.name, hp.root, split, options)
+        return self._read(hp.name, hp.root, split, options, split_key or f"the data.*_split key set to {split!r}")
 
-    def _mix_records(self, extra: dict[str, Any]) -> list[HandRecord]:
+    def _mix_records(self, extra: dict[str, Any], index: int | None = None) -> list[HandRecord]:
         """One extra training set of ``mix``: ``{"name", "root", "split" (default train), "reader_options"}``."""
+        if index is None:
+            index = next((i for i, e in enumerate(self.hparams.mix or []) if e is extra), None)
+        where = "data.mix[?]" if index is None else f"data.mix[{index}]"
+        if not isinstance(extra, Mapping):
+            raise DatasetError(f"{where} is {extra!r}; expected {{name: ..., root: ..., split: train}}")
         missing = [k for k in ("name", "root") if k not in extra]
         if missing:
-            raise DatasetError(f"data.mix entry {extra} lacks {missing}; expected {{name: ..., root: ..., split: train}}")
-        return self._read(extra["name"], extra["root"], extra.get("split", "train"), dict(extra.get("reader_options") or {}))
+            raise DatasetError(f"{where} entry {extra} lacks {missing}; expected "
+                               "{name: ..., root: ..., split: train}")
+        try:
+            return self._read(extra["name"], extra["root"], extra.get("split", "train"),
+                              dict(extra.get("reader_options") or {}), f"{where}.split")  # fmt: skip
+        except DatasetError as e:
+            # The reader speaks of data.root / data.reader_options; for a mix entry those are the entry's own keys.
+            raise DatasetError(
+                f"{where} ({extra['name']} at {extra['root']!r}; for this extra training set read data.root as "
+                f"{where}.root and data.reader_options as {where}.reader_options): {e}"
+            ) from e
 
     def prepare_data(self) -> None:
         # Rank 0 only: render the synthetic cache once so DDP ranks never write it concurrently.
-        if self.hparams.name == "synthetic":
-            for split in self._splits():
-                self._main_records(split)
-        for extra in self.hparams.mix or []:
-            if extra.get("name") == "synthetic":
-                self._mix_records(extra)
+        hp = self.hparams
+        if hp.name == "synthetic":
+            for role in ("train", "val", "test"):
+                split = hp.get(f"{role}_split")
+                if split:
+                    self._main_records(split, f"data.{role}_split")
+        for i, extra in enumerate(hp.mix or []):
+            if isinstance(extra, Mapping) and extra.get("name") == "synthetic":
+                self._mix_records(extra, i)
 
     def _splits(self) -> list[str]:
         hp = self.hparams
@@ -167,12 +189,12 @@ class HandDataModule(L.LightningDataModule):
         for role, split in want:
             if not split or role in self.datasets:
                 continue
-            records = self._main_records(split)
+            records = self._main_records(split, f"data.{role}_split")
             dataset: Dataset = HandDataset(records, self._builder(augment=role == "train"), augment=role == "train")
             if role == "train" and hp.mix:
                 parts = [dataset]
-                for extra in hp.mix:
-                    parts.append(HandDataset(self._mix_records(extra), self._builder(augment=True), augment=True))
+                for i, extra in enumerate(hp.mix):
+                    parts.append(HandDataset(self._mix_records(extra, i), self._builder(augment=True), augment=True))
                 dataset = ConcatDataset(parts)
             self.datasets[role] = dataset
             log.info("%s: %s/%s → %d samples", role, hp.name, split, len(dataset))
@@ -211,3 +233,32 @@ class HandDataModule(L.LightningDataModule):
 
     def predict_dataloader(self) -> DataLoader:
         return self._loader("test", shuffle=False)
+
+
+#: Reader options that drop samples (so an empty split may come from them).
+_FILTERING_OPTIONS = ("skip_missing_images", "min_valid_tips", "min_visible", "val_fraction", "label_prefix", "boxes")
+
+
+def _empty_split_message(name: str, root: str, split: str, options: dict[str, Any], split_key: str) -> str:
+    """Why a split can come back without records and what to change, naming the real config keys."""
+    if name == "synthetic":
+        from handpose.data.record import SPLITS as splits
+
+        hint = (f"data.num_samples.{split} (here {options.get('num_samples')!r}) asks for no samples: set it to a "
+                "positive number")  # fmt: skip
+    else:
+        from handpose.data.readers import READERS
+
+        splits = READERS[name].SPLITS if name in READERS else ("test",)
+        filters = {k: v for k, v in options.items() if k in _FILTERING_OPTIONS}
+        hint = "every annotated sample was filtered out or the annotation files hold none"
+        if filters:
+            hint += (f"; the reader options {filters} (data.reader_options / data.split_reader_options.{split}) "
+                     "drop samples: relax them")  # fmt: skip
+        hint += "; `python -m handpose.data.inspect` shows what each split holds"
+    return (
+        f"dataset {name!r} at data.root={root!r}: split {split!r} (chosen by {split_key}) has no samples. {hint}. "
+        f"This dataset has the splits {list(splits)}: set {split_key} to another one of them, or to null to skip "
+        "that loader."
+    )
+

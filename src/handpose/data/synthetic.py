@@ -11,16 +11,28 @@ own visibility from the renderer's depth buffer (:func:`handpose.data.render.poi
 by the hand itself, e.g. a finger behind the palm, is annotated but not visible). Samples are rendered once and cached on disk under ``root/<fingerprint>/<split>/``; the
 fingerprint covers everything that changes pixels or labels, so a cache is never silently reused for other settings.
 A split cached with fewer samples than asked for is extended (sample ``i`` does not depend on the split size).
+
+Rendering runs in spawned worker processes, or in the calling process when workers cannot start there
+(:func:`spawn_blocker`: a main script that calls the reader outside an ``if __name__ == "__main__":`` guard, code
+piped to ``python -``, a daemonic process such as a data-loader worker) or die; a one-line warning says so and why.
+Every cache file (images, ``annotations.npz``, ``config.json``) is written atomically (a temporary file renamed into
+place), and a cache that a killed or older run left unreadable or incomplete is detected and rendered again.
 """
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import json
 import logging
+import multiprocessing as mp
 import os
+import sys
+import threading
+import tokenize
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from types import FrameType
 from typing import Any
 
 import cv2
@@ -39,6 +51,7 @@ from handpose.data.render import (
     random_skin_tone,
     render_mesh,
 )
+from handpose.utils.io import atomic_save, atomic_write_bytes, atomic_write_json
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +91,41 @@ class SyntheticConfig:
     visibility_tolerance_mm: float = 12.0
     wrist_visibility_tolerance_mm: float = 25.0
 
+    def __post_init__(self) -> None:
+        """Check every setting up front, naming its config key (instead of an error deep inside the renderer)."""
+
+        def bad(name: str, what: str) -> DatasetError:
+            return DatasetError(f"synthetic: data.reader_options.{name} must be {what}, got {getattr(self, name)!r}")
+
+        def number(value: Any) -> bool:
+            return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and bool(
+                np.isfinite(value)
+            )
+
+        def integer(name: str, lo: int, hi: int | None = None) -> None:
+            v = getattr(self, name)
+            if not (number(v) and int(v) == v and v >= lo and (hi is None or v <= hi)):
+                raise bad(name, f"an integer >= {lo}" + (f" and <= {hi}" if hi is not None else ""))
+
+        integer("image_size", 16)
+        integer("seed", 0)
+        integer("supersample", 1, 8)
+        integer("jpeg_quality", 1, 100)
+        for name in ("depth_range", "focal_range", "yaw_deg", "pitch_deg", "roll_deg"):
+            v = getattr(self, name)
+            positive = name in ("depth_range", "focal_range")
+            if not (isinstance(v, (tuple, list)) and len(v) == 2 and all(number(x) for x in v) and v[0] <= v[1]
+                    and (not positive or v[0] > 0)):  # fmt: skip
+                raise bad(name, "a pair [low, high] of numbers with low <= high" + (", both > 0" if positive else ""))
+        if not (number(self.left_fraction) and 0 <= self.left_fraction <= 1):
+            raise bad("left_fraction", "a number in [0, 1]")
+        for name in ("beta_std", "tip_inset_mm", "wrist_proximal_mm", "bone_scale_std", "visibility_tolerance_mm",
+                     "wrist_visibility_tolerance_mm", "knuckle_fraction"):  # fmt: skip
+            if not (number(getattr(self, name)) and getattr(self, name) >= 0):
+                raise bad(name, "a number >= 0")
+        if self.viewpoint not in ("natural", "uniform"):
+            raise bad("viewpoint", "'natural' or 'uniform'")
+
     def convention(self) -> AnnotationConvention:
         return AnnotationConvention(self.knuckle_fraction, self.tip_inset_mm, self.wrist_proximal_mm, self.bone_scale_std)
 
@@ -94,7 +142,11 @@ class SyntheticGenerator:
         from handpose.hand.hand_model import HandModel
 
         if config.hand_model != "embedded":
-            raise DatasetError("synthetic data is rendered with the embedded hand model (data.hand_model=embedded)")
+            raise DatasetError(
+                f"synthetic: data.reader_options.hand_model={config.hand_model!r}, but synthetic data is rendered with "
+                "the embedded hand model only; remove data.reader_options.hand_model or set it to 'embedded' (the "
+                "network's own hand model is the separate hand_model config group, e.g. hand_model=mano)"
+            )
         self.config = config
         self.convention = config.convention()
         self.model = HandModel(source="embedded", use_pca=False, flat_hand_mean=True).eval()
@@ -106,7 +158,8 @@ class SyntheticGenerator:
         if cfg.viewpoint == "uniform":
             return Rotation.random(random_state=rng)
         if cfg.viewpoint != "natural":
-            raise DatasetError(f"synthetic: viewpoint must be 'natural' or 'uniform', got {cfg.viewpoint!r}")
+            raise DatasetError(f"synthetic: data.reader_options.viewpoint must be 'natural' or 'uniform', got "
+                               f"{cfg.viewpoint!r}")
         yaw, pitch, roll = (np.deg2rad(rng.uniform(*r)) for r in (cfg.yaw_deg, cfg.pitch_deg, cfg.roll_deg))
         # Camera-frame rotations applied to the palm-facing, fingers-up view (extrinsic: yaw, then pitch, then roll).
         return Rotation.from_euler("yxz", [yaw, pitch, roll]) * _PALM_TO_CAMERA
@@ -198,23 +251,74 @@ def _split_dir(root: str | os.PathLike, config: SyntheticConfig, split: str) -> 
     return Path(root).expanduser() / f"synthetic_{config.fingerprint()}" / split
 
 
+#: Per-sample shapes of the cached arrays (``N`` samples first).
+_ARRAY_SHAPES = {
+    "joints3d": (21, 3), "joints2d": (21, 2), "visible": (21,), "joints3d_model": (21, 3), "joints2d_model": (21, 2),
+    "visible_model": (21,), "K": (3, 3), "is_left": (), "hand_pose": (45,), "betas": (10,), "global_orient": (3,),
+}  # fmt: skip
+
+
+def _image_name(index: int) -> str:
+    return f"{index:06d}.jpg"
+
+
+def _check_annotations(ann: dict[str, np.ndarray]) -> None:
+    """Raise ``ValueError`` unless ``ann`` holds every key with one length, the per-sample shapes and finite values."""
+    n = len(ann["joints3d"])
+    for key, shape in _ARRAY_SHAPES.items():
+        arr = ann[key]
+        if arr.shape != (n, *shape):
+            raise ValueError(f"{key!r} has shape {arr.shape}, expected {(n, *shape)}")
+        if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+            raise ValueError(f"{key!r} holds NaN/Inf")
+
+
 def _load_annotations(split_dir: Path) -> dict[str, np.ndarray]:
+    """The cached labels of ``split_dir``, cut to the samples whose image is on disk; ``{}`` when there is no usable
+    cache. A cache that cannot be read (a run killed while writing it with an older version, a damaged or foreign
+    file) is reported and ignored, so the caller renders it again instead of crashing or using it."""
     path = split_dir / "annotations.npz"
     if not path.is_file():
         return {}
     try:
-        with np.load(path) as npz:
-            return {k: npz[k] for k in _ARRAY_KEYS}
-    except Exception as exc:  # interrupted write or foreign file: say so, then rebuild
-        log.warning("synthetic cache %s is unreadable (%s); it will be re-rendered", path, exc)
+        with np.load(path, allow_pickle=False) as npz:
+            ann = {k: npz[k] for k in _ARRAY_KEYS}
+        _check_annotations(ann)
+    except Exception as exc:  # truncated zip, bad CRC, missing key, wrong shapes: say so, then rebuild
+        log.warning("synthetic cache %s is unreadable or incomplete (%s: %s), e.g. cut short by a killed run; it "
+                    "will be re-rendered", path, type(exc).__name__, exc)  # fmt: skip
+        return {}
+    n = len(ann["joints3d"])
+    sizes = _image_sizes(split_dir / "images")
+    first_bad = next((i for i in range(n) if not sizes.get(_image_name(i))), n)
+    if first_bad < n:
+        log.warning("synthetic cache %s: image %s of its %d samples is missing or empty; samples %d.. will be "
+                    "re-rendered", split_dir, _image_name(first_bad), n, first_bad)  # fmt: skip
+        ann = {k: v[:first_bad] for k, v in ann.items()}
+    return ann
+
+
+def _image_sizes(folder: Path) -> dict[str, int]:
+    """``{file name: size in bytes}`` of the files in ``folder`` (one directory scan; empty if it does not exist)."""
+    try:
+        with os.scandir(folder) as it:
+            return {e.name: e.stat().st_size for e in it if e.is_file()}
+    except FileNotFoundError:
         return {}
 
 
 _WORKER: dict[str, Any] = {}
 
+#: Samples per task of the render pool (and per progress update).
+_CHUNK = 25
+
 
 def _render_chunk(split_dir: str, config: SyntheticConfig, split: str, indices: list[int]) -> list[dict[str, np.ndarray]]:
-    """Render ``indices`` of ``split`` into ``split_dir/images`` (one process; torch kept to one thread)."""
+    """Render ``indices`` of ``split`` into ``split_dir/images`` (one process; torch kept to one thread).
+
+    Each JPEG is written atomically (a temporary file renamed into place), so a killed run never leaves a cut image
+    under a final name.
+    """
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # tiny matmuls: threads only add overhead, and several processes render at once
     try:
@@ -226,15 +330,114 @@ def _render_chunk(split_dir: str, config: SyntheticConfig, split: str, indices: 
         out = []
         for index in indices:
             sample = generator.sample(split, index)
-            cv2.imwrite(
-                str(Path(split_dir) / "images" / f"{index:06d}.jpg"),
-                cv2.cvtColor(sample["image"], cv2.COLOR_RGB2BGR),
-                [cv2.IMWRITE_JPEG_QUALITY, config.jpeg_quality],
-            )
+            bgr = cv2.cvtColor(sample["image"], cv2.COLOR_RGB2BGR)
+            ok, jpeg = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, config.jpeg_quality])
+            if not ok:
+                raise RuntimeError(f"synthetic sample {split}/{index}: OpenCV could not encode the JPEG")
+            atomic_write_bytes(Path(split_dir) / "images" / _image_name(index), jpeg.tobytes())
             out.append({k: np.asarray(sample[k]) for k in _ARRAY_KEYS})
         return out
     finally:
         torch.set_num_threads(threads)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Can this process render in spawned worker processes?
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _is_main_guard(test: ast.expr) -> bool:
+    """``__name__ == "__main__"`` (either way round)."""
+    if not (isinstance(test, ast.Compare) and len(test.ops) == 1 and isinstance(test.ops[0], ast.Eq)):
+        return False
+    sides = (test.left, test.comparators[0])
+    return any(isinstance(x, ast.Name) and x.id == "__name__" for x in sides) and any(
+        isinstance(x, ast.Constant) and x.value == "__main__" for x in sides
+    )
+
+
+def _main_file_for_spawn() -> str | None:
+    """The file a spawned worker re-runs as its ``__mp_main__`` before it can work, or None when it re-runs nothing.
+
+    The same rules as ``multiprocessing.spawn.get_preparation_data``: a main module run by name (``python -m mod``)
+    is re-imported by name unless it is a package's ``__main__``; otherwise its ``__file__`` is re-run as a script
+    (a main module without a ``__file__``, e.g. ``python -c`` or an interactive session, is not re-run at all).
+    """
+    main = sys.modules.get("__main__")
+    if main is None:
+        return None
+    name = getattr(getattr(main, "__spec__", None), "name", None)
+    if name is not None:
+        if name == "__main__" or name.endswith(".__main__"):
+            return None
+        origin = getattr(main.__spec__, "origin", None)
+        return origin if isinstance(origin, str) and origin.endswith(".py") else None
+    path = getattr(main, "__file__", None)
+    if path is None:
+        return None
+    if os.path.splitext(os.path.basename(path))[0] == "ipython":
+        return None
+    base = getattr(mp.process, "ORIGINAL_DIR", None) or os.getcwd()
+    return os.path.normpath(os.path.join(base, path))
+
+
+def _main_module_frames(main_globals: dict[str, Any]) -> list[FrameType]:
+    """The module-level frames of ``__main__`` on this thread's stack and on the main thread's."""
+    frames: list[FrameType] = []
+    starts = [sys._getframe()]
+    main_thread = sys._current_frames().get(threading.main_thread().ident)  # type: ignore[arg-type]
+    if main_thread is not None:
+        starts.append(main_thread)
+    for frame in starts:
+        f: FrameType | None = frame
+        while f is not None:
+            if f.f_code.co_name == "<module>" and f.f_globals is main_globals:
+                frames.append(f)
+            f = f.f_back
+    return frames
+
+
+def spawn_blocker() -> str | None:
+    """Why worker processes cannot render for this process (None: they can). Checked before any worker starts.
+
+    A spawned worker first re-runs the parent's main script (as ``__mp_main__``). That works only when the script
+    keeps its work under ``if __name__ == "__main__":``; a script without that guard would run again in every worker
+    (and fail there with ``BrokenProcessPool`` in the parent), and code read from stdin cannot be re-run at all. A
+    daemonic process (a data-loader worker) may not start processes either.
+    """
+    process = mp.current_process()
+    if process.daemon:
+        return f"this is a daemonic process ({process.name}, e.g. a data-loader worker), which cannot start workers"
+    path = _main_file_for_spawn()
+    if path is None:
+        return None
+    if not os.path.isfile(path):
+        return (f"the main module comes from {os.path.basename(path)!r}, not a file a worker process can re-import "
+                "(e.g. a script piped to `python -`); save it as a file with an `if __name__ == \"__main__\":` guard "
+                "to render in parallel")  # fmt: skip
+    try:
+        with tokenize.open(path) as fh:
+            tree = ast.parse(fh.read(), filename=path)
+    except (OSError, SyntaxError, ValueError) as exc:
+        return (f"the main script {path} cannot be parsed to check it for an `if __name__ == \"__main__\":` guard "
+                f"({exc})")
+    guards = [(node.lineno, node.end_lineno or node.lineno) for node in tree.body
+              if isinstance(node, ast.If) and _is_main_guard(node.test)]  # fmt: skip
+    main = sys.modules["__main__"]
+    lines = [f.f_lineno for f in _main_module_frames(vars(main))]
+    if lines:  # the script's top-level code is running: is the statement that led here inside a guard?
+        unguarded = not all(any(lo <= line <= hi for lo, hi in guards) for line in lines)
+    else:
+        unguarded = not guards
+    if unguarded:
+        return (f"the main script {path} calls this outside an `if __name__ == \"__main__\":` guard, so every worker "
+                "process would run the script again; put the script's work under that guard to render in parallel")
+    return None
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# The cache
+# ----------------------------------------------------------------------------------------------------------------
 
 
 def ensure_rendered(
@@ -247,45 +450,105 @@ def ensure_rendered(
 ) -> Path:
     """Make sure samples ``0..num_samples-1`` of ``split`` exist in the cache; render what is missing. Returns the dir.
 
-    ``workers`` processes render in parallel (default: the CPU count, at most 8); small requests render in-process.
+    ``workers`` processes render in parallel (default: the CPU count, at most 8); small requests render in-process,
+    and so does everything when worker processes cannot start here (:func:`spawn_blocker`) or die (a one-line
+    warning says why). Every cache file is written atomically, and a cache cut short by a killed run is detected
+    and rendered again.
     """
+    return _ensure(root, split, num_samples, config, progress, workers)[0]
+
+
+def _ensure(
+    root: str | os.PathLike, split: str, num_samples: int, config: SyntheticConfig, progress: bool, workers: int | None
+) -> tuple[Path, dict[str, np.ndarray]]:
     if split not in SPLITS:
         raise DatasetError(f"synthetic: unknown split {split!r}; the synthetic dataset has splits {list(SPLITS)}")
     split_dir = _split_dir(root, config, split)
-    (split_dir / "images").mkdir(parents=True, exist_ok=True)
+    try:
+        (split_dir / "images").mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise DatasetError(
+            f"synthetic: cannot create the render cache {str(split_dir)!r} under data.root={str(root)!r} "
+            f"({type(e).__name__}: {e.strerror or e}); data.root is the folder the synthetic renders are cached in "
+            "(default ${paths.cache_dir}/synthetic; HANDPOSE_CACHE moves paths.cache_dir): set it to a writable "
+            "folder"
+        ) from e
     ann = _load_annotations(split_dir)
     have = len(ann.get("joints3d", []))
     if have >= num_samples:
-        return split_dir
+        return split_dir, ann
     from tqdm.auto import tqdm
 
     todo = list(range(have, num_samples))
-    workers = min(os.cpu_count() or 1, 8) if workers is None else max(1, workers)
-    chunk = 25
-    chunks = [todo[i : i + chunk] for i in range(0, len(todo), chunk)]
-    results: list[list[dict[str, np.ndarray]]] = [[] for _ in chunks]
+    workers = min(os.cpu_count() or 1, 8) if workers is None else max(1, int(workers))
+    chunks = [todo[i : i + _CHUNK] for i in range(0, len(todo), _CHUNK)]
+    results: list[list[dict[str, np.ndarray]] | None] = [None] * len(chunks)
     bar = tqdm(total=len(todo), desc=f"rendering synthetic {split} (cached for next time)", disable=not progress, unit="img")
-    if workers == 1 or len(todo) <= 2 * chunk:
-        for i, idx in enumerate(chunks):
+    if workers > 1 and len(todo) > 2 * _CHUNK:
+        if getattr(mp.current_process(), "_inheriting", False):
+            # A worker re-running an unguarded main script got here: stop it at once (its parent then renders in
+            # one process) rather than render the whole split again inside the worker.
+            raise RuntimeError("handpose: a spawned worker process re-ran its parent's main script up to synthetic "
+                               "rendering; the parent renders in one process instead")  # fmt: skip
+        reason = spawn_blocker()
+        if reason is None:
+            _render_parallel(str(split_dir), config, split, chunks, results, workers, bar)
+        else:
+            log.warning("synthetic %s: rendering %d samples in this one process instead of %d worker processes: %s",
+                        split, len(todo), workers, reason)  # fmt: skip
+    for i, idx in enumerate(chunks):
+        if results[i] is None:
             results[i] = _render_chunk(str(split_dir), config, split, idx)
             bar.update(len(idx))
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
-            futures = {pool.submit(_render_chunk, str(split_dir), config, split, idx): i for i, idx in enumerate(chunks)}
-            for fut in as_completed(futures):
-                results[futures[fut]] = fut.result()
-                bar.update(len(chunks[futures[fut]]))
     bar.close()
-    new = {k: np.stack([r[k] for part in results for r in part]) for k in _ARRAY_KEYS}
+    new = {k: np.stack([r[k] for part in results for r in part]) for k in _ARRAY_KEYS}  # type: ignore[union-attr]
     merged = {k: np.concatenate([ann[k], new[k]]) if have else new[k] for k in _ARRAY_KEYS}
-    tmp = split_dir / "annotations.tmp.npz"
-    np.savez(tmp, **merged)
-    os.replace(tmp, split_dir / "annotations.npz")  # atomic: an interrupted run never leaves a half-written file
-    (split_dir / "config.json").write_text(json.dumps(asdict(config), indent=2))
-    return split_dir
+    # Atomic (a temporary file renamed into place): an interrupted run leaves the previous annotations intact, and
+    # the annotations are written after every image they describe.
+    atomic_save(split_dir / "annotations.npz", lambda fh: np.savez(fh, **merged))
+    atomic_write_json(split_dir / "config.json", asdict(config))
+    return split_dir, merged
+
+
+def _render_parallel(
+    split_dir: str,
+    config: SyntheticConfig,
+    split: str,
+    chunks: list[list[int]],
+    results: list[list[dict[str, np.ndarray]] | None],
+    workers: int,
+    bar: Any,
+) -> None:
+    """Render ``chunks`` in ``workers`` spawned processes into ``results``; when the pool cannot start or a worker
+    dies, warn once and return with the unfinished chunks left ``None`` (the caller renders those itself)."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from concurrent.futures.process import BrokenProcessPool
+
+    def fall_back(exc: BaseException, what: str) -> None:
+        left = sum(len(c) for c, r in zip(chunks, results) if r is None)
+        log.warning("synthetic %s: %s (%s: %s); rendering the remaining %d samples in this one process",
+                    split, what, type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "", left)  # fmt: skip
+
+    try:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+    except (OSError, ImportError, NotImplementedError, RuntimeError, AssertionError, ValueError) as exc:
+        fall_back(exc, f"{workers} worker processes cannot be created here")
+        return
+    with pool:
+        try:
+            futures = {pool.submit(_render_chunk, split_dir, config, split, idx): i for i, idx in enumerate(chunks)}
+        except (BrokenProcessPool, OSError, RuntimeError, AssertionError) as exc:
+            fall_back(exc, "worker processes cannot start here")
+            return
+        try:
+            for fut in as_completed(futures):
+                i = futures[fut]
+                results[i] = fut.result()
+                bar.update(len(chunks[i]))
+        except BrokenProcessPool as exc:
+            fall_back(exc, "a worker process died before finishing")
+            for fut in futures:
+                fut.cancel()
 
 
 def read(
@@ -308,12 +571,19 @@ def read(
     valid = set(SyntheticConfig.__dataclass_fields__)
     unknown = set(options) - valid
     if unknown:
-        raise DatasetError(f"synthetic: unknown option(s) {sorted(unknown)}; valid options are {sorted(valid)}")
+        raise DatasetError(f"synthetic: unknown option(s) {sorted(unknown)} in data.reader_options; valid options "
+                           f"are {sorted(valid | {'labels', 'render_workers', 'progress'})} (and data.num_samples "
+                           "sets the split sizes)")  # fmt: skip
     options = {k: tuple(v) if isinstance(v, list) else v for k, v in options.items()}
-    config = SyntheticConfig(**options)
+    try:
+        config = SyntheticConfig(**options)
+        config.fingerprint()
+    except DatasetError:
+        raise
+    except (TypeError, ValueError) as e:  # e.g. a value json cannot fingerprint
+        raise DatasetError(f"synthetic: data.reader_options {options} cannot configure the renderer ({e})") from e
     n = DEFAULT_SIZES.get(split, 0) if num_samples is None else int(num_samples)
-    split_dir = ensure_rendered(root, split, n, config, progress=progress, workers=render_workers)
-    ann = _load_annotations(split_dir)
+    split_dir, ann = _ensure(root, split, n, config, progress=progress, workers=render_workers)
     suffix = "" if labels == "annotated" else "_model"
     records = []
     for i in range(n):

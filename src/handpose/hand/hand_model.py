@@ -19,6 +19,7 @@ import torch
 from smplx.lbs import batch_rodrigues, lbs
 from torch import Tensor, nn
 
+from handpose.errors import ConfigError
 from handpose.hand.mano_io import HandModelFileError, load_mano_file, validate_arrays
 from handpose.hand.skeleton import MANO_TO_CANONICAL
 
@@ -50,10 +51,11 @@ def load_hand_model_arrays(source: str = "embedded", path: str | None = None) ->
         if not path:
             raise HandModelFileError(
                 "hand_model.source=mano needs hand_model.path=/path/to/MANO_RIGHT.pkl "
-                "(download from https://mano.is.tue.mpg.de)"
+                "(download from https://mano.is.tue.mpg.de), or use the embedded model (hand_model=embedded)"
             )
         return load_mano_file(path)
-    raise HandModelFileError(f"hand_model.source must be 'embedded' or 'mano', got {source!r}")
+    raise ConfigError(f"hand_model.source must be 'embedded' or 'mano', got {source!r} (pick the config group "
+                      "hand_model=embedded or hand_model=mano)")
 
 
 class HandModel(nn.Module):
@@ -82,11 +84,23 @@ class HandModel(nn.Module):
         tip_vertex_ids: list[int] | None = None,
     ) -> None:
         super().__init__()
-        data = load_hand_model_arrays(source, path)
-        if not 1 <= num_pca_comps <= 45:
-            raise ValueError(f"hand_model.num_pca_comps must be in 1..45, got {num_pca_comps}")
+        try:
+            ok = int(num_pca_comps) == num_pca_comps and 1 <= int(num_pca_comps) <= 45
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise ConfigError(f"hand_model.num_pca_comps must be an integer in 1..45, got {num_pca_comps!r}")
+        num_pca_comps = int(num_pca_comps)
         if side not in ("right", "left"):
-            raise ValueError(f"hand_model.side must be 'right' or 'left', got {side!r}")
+            raise ConfigError(f"hand_model.side must be 'right' or 'left', got {side!r}")
+        data = load_hand_model_arrays(source, path)
+        n_components = np.asarray(data["hands_components"]).shape[0]
+        if use_pca and n_components < num_pca_comps:
+            raise HandModelFileError(
+                f"hand_model.num_pca_comps={num_pca_comps} but the {source} hand model"
+                f"{f' {path!r}' if source == 'mano' else ''} has only {n_components} pose components "
+                "(hands_components rows); lower hand_model.num_pca_comps or use the official MANO file"
+            )
         self.use_pca, self.num_pca_comps, self.flat_hand_mean = use_pca, num_pca_comps, flat_hand_mean
 
         v_template = np.asarray(data["v_template"], dtype=np.float64)

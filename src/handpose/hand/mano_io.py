@@ -18,8 +18,10 @@ from typing import Any
 import numpy as np
 
 from handpose.errors import HandposeError
+from handpose.utils.io import atomic_save
 
-#: Keys every MANO-format model must provide, with their expected shapes (V = vertex count, free).
+#: Keys every MANO-format model must provide, with their expected shapes (V = vertex count, free). The official
+#: ``MANO_RIGHT.pkl`` / ``MANO_LEFT.pkl`` hold all of them.
 REQUIRED_KEYS: dict[str, str] = {
     "v_template": "(V, 3) rest vertices, metres",
     "f": "(F, 3) triangle indices",
@@ -117,11 +119,20 @@ def load_mano_file(path: str | os.PathLike) -> dict[str, Any]:
         raise
     except Exception as exc:  # corrupt file, wrong format: say which file and what was expected
         raise HandModelFileError(
-            f"could not read hand model file {str(path)!r} ({type(exc).__name__}: {exc}); expected the official "
-            "MANO_RIGHT.pkl / MANO_LEFT.pkl or an .npz with the keys " + ", ".join(REQUIRED_KEYS)
+            f"could not read hand model file {str(path)!r} ({type(exc).__name__}: {exc}): it looks truncated or "
+            "corrupt, or is not a MANO model. Expected the official MANO_RIGHT.pkl / MANO_LEFT.pkl or an .npz with "
+            f"the keys {', '.join(REQUIRED_KEYS)}. {_FIX}"
         ) from exc
-    validate_arrays(data, source=str(path))
+    validate_arrays(data, source=repr(str(path)))
     return data
+
+
+#: What to do about a broken or incomplete model file (the config keys are those of conf/hand_model/*.yaml).
+_FIX = (
+    "Download the model again from https://mano.is.tue.mpg.de (mano_v1_2/models/MANO_RIGHT.pkl) and point "
+    "hand_model.path at it (a converted .npz: convert it again with `python -m handpose.hand.convert_mano IN.pkl "
+    "OUT.npz`), or use the embedded model (hand_model=embedded)"
+)
 
 
 def validate_arrays(data: dict[str, Any], source: str) -> None:
@@ -129,10 +140,23 @@ def validate_arrays(data: dict[str, Any], source: str) -> None:
     missing = [k for k in REQUIRED_KEYS if k not in data]
     if missing:
         expected = "; ".join(f"{k}: {REQUIRED_KEYS[k]}" for k in missing)
-        raise HandModelFileError(f"{source}: missing key(s) {missing} — a MANO-format model needs {expected}")
-    v = np.asarray(data["v_template"]).shape
-    if len(v) != 2 or v[1] != 3:
-        raise HandModelFileError(f"{source}: key 'v_template' must be (V, 3), got {v}")
+        found = sorted(str(k) for k in data)
+        raise HandModelFileError(
+            f"{source}: missing key(s) {missing} — a MANO-format model needs {expected}. The file has {found}: it "
+            f"is not a complete MANO model (the official MANO_RIGHT.pkl has every key). {_FIX}"
+        )
+    shapes = {}
+    for key in REQUIRED_KEYS:
+        shape = getattr(data[key], "shape", None)
+        if shape is None:
+            shape = np.shape(data[key]) if isinstance(data[key], (list, tuple, int, float)) else None
+        if shape is None:
+            raise HandModelFileError(f"{source}: key {key!r} is a {type(data[key]).__name__}, expected an array "
+                                     f"{REQUIRED_KEYS[key]}. {_FIX}")  # fmt: skip
+        shapes[key] = tuple(shape)
+    v = shapes["v_template"]
+    if len(v) != 2 or v[1] != 3 or v[0] == 0:
+        raise HandModelFileError(f"{source}: key 'v_template' must be (V, 3) with V > 0, got {v}. {_FIX}")
     n_verts = v[0]
     expect = {
         "weights": (n_verts, 16),
@@ -144,17 +168,33 @@ def validate_arrays(data: dict[str, Any], source: str) -> None:
         "J_regressor": (16, n_verts),
     }
     for key, shape in expect.items():
-        got = tuple(data[key].shape)
+        got = shapes[key]
         if len(got) != len(shape) or any(s is not None and s != g for s, g in zip(shape, got)):
-            raise HandModelFileError(f"{source}: key {key!r} has shape {got}, expected {shape} (None = any)")
+            raise HandModelFileError(f"{source}: key {key!r} has shape {got}, expected {shape} (None = any): "
+                                     f"{REQUIRED_KEYS[key]}. {_FIX}")  # fmt: skip
     faces = np.asarray(data["f"])
-    if faces.ndim != 2 or faces.shape[1] != 3 or faces.max() >= n_verts or faces.min() < 0:
-        raise HandModelFileError(f"{source}: key 'f' must be (F, 3) indices into {n_verts} vertices")
+    if (faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0 or faces.dtype.kind not in "iu"
+            or faces.max() >= n_verts or faces.min() < 0):  # fmt: skip
+        raise HandModelFileError(f"{source}: key 'f' must be a non-empty (F, 3) integer array of indices into "
+                                 f"{n_verts} vertices, got shape {faces.shape} dtype {faces.dtype}. {_FIX}")
+    parents = np.asarray(data["kintree_table"])[0, 1:]
+    if not np.issubdtype(parents.dtype, np.number) or not ((parents >= 0) & (parents < np.arange(1, 16))).all():
+        raise HandModelFileError(f"{source}: key 'kintree_table' row 0 must give each joint 1..15 a parent with a "
+                                 f"smaller index, got {parents.tolist()}. {_FIX}")  # fmt: skip
+    for key in ("v_template", "weights", "shapedirs", "posedirs", "hands_components", "hands_mean"):
+        arr = np.asarray(data[key])
+        if not np.issubdtype(arr.dtype, np.number) or not np.isfinite(arr).all():
+            raise HandModelFileError(f"{source}: key {key!r} must hold finite numbers, got dtype {arr.dtype}"
+                                     f"{'' if not np.issubdtype(arr.dtype, np.number) else ' with NaN/Inf'}. {_FIX}")
 
 
 def save_npz(data: dict[str, Any], path: str | os.PathLike) -> None:
-    """Write a MANO-format dict as a chumpy-free ``.npz`` (sparse regressor densified)."""
+    """Write a MANO-format dict as a chumpy-free ``.npz`` (sparse regressor densified), atomically: an interrupted
+    conversion never leaves a cut file under ``path``. ``.npz`` is appended when ``path`` lacks it (as numpy does)."""
     arrays = {k: (v.toarray() if hasattr(v, "toarray") else np.asarray(v)) for k, v in data.items()}
     arrays = {k: v for k, v in arrays.items() if v.dtype != object}
-    np.savez_compressed(path, **arrays)
+    path = Path(path)
+    if path.suffix != ".npz":
+        path = path.with_name(path.name + ".npz")
+    atomic_save(path, lambda fh: np.savez_compressed(fh, **arrays))
 

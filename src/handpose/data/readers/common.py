@@ -19,13 +19,41 @@ from handpose.data.record import DatasetError
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 
 
+#: The config keys that pick the split a data module reads for each stage (``null`` disables that loader).
+SPLIT_KEYS = "data.train_split / data.val_split / data.test_split"
+
+
+def option_key(option: str, value: object | None = None) -> str:
+    """How a user sets reader option ``option``: its config key and, with ``value``, the command-line override.
+
+    ``++`` adds the key when the data config does not list it and overrides it when it does (plain ``key=value``
+    fails for a key the config lacks, e.g. ``skip_missing_images``).
+    """
+    key = f"data.reader_options.{option}"
+    if value is None:
+        return key
+    return f"{key}={value} (on the command line: ++{key}={value})"
+
+
 def check_split(dataset: str, split: str, splits: Sequence[str]) -> None:
     """Raise ``DatasetError`` unless ``split`` is one of ``splits``."""
     if split not in splits:
         raise DatasetError(
             f"{dataset}: split {split!r} does not exist; this dataset has the splits {tuple(splits)}. "
-            "Pick one of those (D+O and EgoDexter are test sets only)."
+            f"Set the config key that asked for {split!r} ({SPLIT_KEYS}) to one of those, or to null to disable "
+            "that loader (D+O and EgoDexter are test sets only: their data configs set train_split and val_split "
+            "to null)."
         )
+
+
+def corrupt_file(dataset: str, path: str, error: BaseException, expected: str, url: str) -> DatasetError:
+    """The error for an annotation file that exists but cannot be parsed: truncated (an interrupted download or
+    extraction) or damaged. Names the file, the low-level error, what was expected and how to get it again."""
+    return DatasetError(
+        f"{dataset}: annotation file {path!r} looks truncated or corrupt ({type(error).__name__}: {error}); "
+        f"expected {expected}. An interrupted download or extraction leaves such a file: re-download the dataset "
+        f"from {url} and extract it again (or restore this one file)."
+    )
 
 
 def resolve_root(
@@ -51,8 +79,10 @@ def resolve_root(
     missing = [r for r in required if not os.path.exists(os.path.join(root, r))]
     what = "does not exist" if not os.path.isdir(root) else f"lacks {', '.join(missing)}"
     raise DatasetError(
-        f"{dataset}: dataset root {root!r} {what}. Expected this layout under the root:\n{layout.rstrip()}\n"
-        f"Download it from the official page {url} and pass the extracted folder as root."
+        f"{dataset}: dataset root data.root={root!r} {what}. The folder should hold this layout (the archive's top "
+        f"folder or its parent):\n{layout.rstrip()}\n"
+        f"Download the dataset from its official page {url}, extract it and set data.root to the extracted folder "
+        f"(command line: data.root=/path/to/it; the default is under paths.data_dir)."
     )
 
 
@@ -80,8 +110,9 @@ def check_no_extra_images(
     if n_images > n_annotations:
         raise DatasetError(
             f"{dataset}: annotation count and image count differ: {annotation_file!r} has {n_annotations} "
-            f"annotations but {image_dir!r} holds {n_images} {what}. Re-extract the annotations/images of the "
-            "same dataset version."
+            f"annotations but {image_dir!r} holds {n_images} {what}. The annotation file may be truncated (an "
+            "interrupted download or extraction) or belong to another version: re-extract the annotations and "
+            "images of the same dataset version."
         )
 
 
@@ -124,7 +155,7 @@ class ImageCheck:
                 raise DatasetError(
                     f"{self.dataset}: image file {first!r} not found ({n_missing} of {len(paths)} annotated "
                     f"samples here lack a file{'; ' + context if context else ''}). Restore the missing files "
-                    "or pass skip_missing_images=True to skip those samples."
+                    f"or skip those samples with {option_key('skip_missing_images', 'true')}."
                 )
             self.n_skipped += n_missing
             self.first_missing = self.first_missing or first
@@ -172,13 +203,16 @@ def hash_fraction(key: str) -> float:
 
 def check_fraction(dataset: str, name: str, value: float) -> float:
     """Validate a split fraction argument in [0, 1)."""
-    value = float(value)
+    try:
+        value = float(value)
+    except (TypeError, ValueError) as e:
+        raise DatasetError(f"{dataset}: {option_key(name)} must be a number in [0, 1), got {value!r}") from e
     if not 0.0 <= value < 1.0:
-        raise DatasetError(f"{dataset}: {name} must be in [0, 1), got {value}")
+        raise DatasetError(f"{dataset}: {option_key(name)} must be in [0, 1), got {value}")
     return value
 
 
-def parse_point_lines(path: str, dims: int, n_fields: int = 5, dataset: str = "") -> np.ndarray:
+def parse_point_lines(path: str, dims: int, n_fields: int = 5, dataset: str = "", url: str = "") -> np.ndarray:
     """Parse a ``;``-separated text file of points, one line per frame (D+O and EgoDexter annotations).
 
     Each line holds at least ``n_fields`` fields ``"a, b[, c]"`` separated by ``;`` (a trailing ``;`` is allowed,
@@ -190,7 +224,8 @@ def parse_point_lines(path: str, dims: int, n_fields: int = 5, dataset: str = ""
         own missing-value markers).
 
     Raises:
-        DatasetError: the file is missing or a line does not have the expected fields/numbers.
+        DatasetError: the file is missing or a line does not have the expected fields/numbers (a short last line
+            is reported as a truncated file; ``url`` is where to download the dataset again).
     """
     try:
         with open(path, encoding="utf-8", errors="replace") as f:
@@ -198,16 +233,25 @@ def parse_point_lines(path: str, dims: int, n_fields: int = 5, dataset: str = ""
     except OSError as e:
         raise DatasetError(f"{dataset}: cannot read annotation file {path!r}: {e}") from e
     expected = "; ".join(", ".join("xyz"[:dims] if dims == 3 else "uv") for _ in range(n_fields)) + ";"
+    last = max((i for i, line in enumerate(lines, start=1) if line.strip()), default=0)
+    where = f"from {url} " if url else ""
+
+    def bad(lineno: int, problem: str) -> DatasetError:
+        state = ("it is the file's last line, so the file looks truncated" if lineno == last
+                 else "the file looks corrupt")  # fmt: skip
+        return DatasetError(
+            f"{dataset}: annotation file {path!r} line {lineno} of {last}: {problem}; {state} (an interrupted "
+            f"download or extraction). Re-download the dataset {where}and extract it again."
+        )
+
     rows = []
     for lineno, line in enumerate(lines, start=1):
         if not line.strip():
             continue
         fields = line.split(";")
         if len(fields) < n_fields:
-            raise DatasetError(
-                f"{dataset}: {path!r} line {lineno}: expected at least {n_fields} ';'-separated fields like "
-                f"{expected!r}, got {len(fields)} in {line[:80]!r}"
-            )
+            raise bad(lineno, f"expected at least {n_fields} ';'-separated fields like {expected!r}, got "
+                              f"{len(fields)} in {line[:80]!r}")  # fmt: skip
         row = np.full((n_fields, dims), np.nan)
         for k, field in enumerate(fields[:n_fields]):
             field = field.strip()
@@ -219,15 +263,14 @@ def parse_point_lines(path: str, dims: int, n_fields: int = 5, dataset: str = ""
             except ValueError:
                 values = []
             if len(values) != dims:
-                raise DatasetError(
-                    f"{dataset}: {path!r} line {lineno} field {k + 1}: expected {dims} comma-separated numbers "
-                    f"(format {expected!r}), got {field[:40]!r}"
-                )
+                raise bad(lineno, f"field {k + 1}: expected {dims} comma-separated numbers (format {expected!r}), "
+                                  f"got {field[:40]!r}")  # fmt: skip
             row[k] = values
         rows.append(row)
     if not rows:
         raise DatasetError(
-            f"{dataset}: annotation file {path!r} is empty; expected one line per frame like {expected!r}"
+            f"{dataset}: annotation file {path!r} is empty; expected one line per frame like {expected!r}. "
+            f"Re-download the dataset {where}and extract it again."
         )
     return np.stack(rows)
 
@@ -257,16 +300,19 @@ def tips_to_joints(
     return joints3d, joints2d, valid
 
 
-def read_tip_uv(uv_file: str, n: int, label_file: str, dataset: str, missing: Callable[[np.ndarray], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def read_tip_uv(
+    uv_file: str, n: int, label_file: str, dataset: str, missing: Callable[[np.ndarray], np.ndarray], url: str = ""
+) -> tuple[np.ndarray, np.ndarray]:
     """Optional 2D fingertip labels ``(n, 5, 2)`` and their validity ``(n, 5)`` (zeros/False when the file is absent).
 
     ``missing`` maps the raw ``(n, 5, 2)`` values to a mask of missing markers (the datasets use different ones).
     """
     if not os.path.isfile(uv_file):
         return np.zeros((n, 5, 2)), np.zeros((n, 5), dtype=bool)
-    uv_raw = parse_point_lines(uv_file, dims=2, dataset=dataset)
+    uv_raw = parse_point_lines(uv_file, dims=2, dataset=dataset, url=url)
     if uv_raw.shape[0] != n:
         raise DatasetError(f"{dataset}: {uv_file!r} has {uv_raw.shape[0]} lines but {label_file!r} has {n}; "
-                           "the 2D and 3D label files must describe the same frames")  # fmt: skip
+                           "the 2D and 3D label files must describe the same frames (one of them may be truncated: "
+                           f"re-download the dataset{' from ' + url if url else ''} and extract it again)")  # fmt: skip
     valid = np.isfinite(uv_raw).all(-1) & ~missing(uv_raw)
     return np.where(valid[..., None], uv_raw, 0.0), valid

@@ -101,9 +101,11 @@ def read(
         seq_dir = os.path.join(root, "data", seq)
         label_file = os.path.join(seq_dir, "annotations", f"{label_prefix}{seq}3D.txt")
         if not os.path.isfile(label_file):
-            raise DatasetError(f"{NAME}: label file {label_file!r} not found; expected data/<Seq>/annotations/"
-                               f"<Seq>3D.txt for every sequence {SEQUENCES} (layout:\n{LAYOUT})")
-        raw = common.parse_point_lines(label_file, dims=3, dataset=NAME)  # (N, 5, 3)
+            prefix = f" (label_prefix={label_prefix!r}, {common.option_key('label_prefix')})" if label_prefix else ""
+            raise DatasetError(f"{NAME}: label file {label_file!r} not found{prefix}; expected data/<Seq>/annotations/"
+                               f"{label_prefix}<Seq>3D.txt for every sequence {SEQUENCES} (layout:\n{LAYOUT}). "
+                               f"Re-extract the dataset from {URL}.")
+        raw = common.parse_point_lines(label_file, dims=3, dataset=NAME, url=URL)  # (N, 5, 3)
         n = raw.shape[0]
         tips_valid = np.isfinite(raw).all(-1) & (raw[..., 2] != MISSING_Z) & (raw[..., 2] > 0)
         tips_depth = raw * (np.array([-1.0, -1.0, 1.0]) if flip_xy else 1.0)
@@ -112,7 +114,9 @@ def read(
         joints3d, joints2d, valid = common.tips_to_joints(tips_color, tips_valid, K_COLOR)
 
         uv_file = os.path.join(seq_dir, "annotations", f"{seq}2D.txt")
-        uv_depth, uv_valid = common.read_tip_uv(uv_file, n, label_file, NAME, missing=lambda uv: (uv < 0).any(-1))
+        uv_depth, uv_valid = common.read_tip_uv(
+            uv_file, n, label_file, NAME, missing=lambda uv: (uv < 0).any(-1), url=URL
+        )
 
         color_dir = os.path.join(seq_dir, "color")
         n_images = common.count_images(color_dir, "Color_", (".bmp",))

@@ -88,7 +88,8 @@ def read(
     """
     common.check_split(NAME, split, SPLITS)
     if labels_frame not in LABELS_FRAMES:
-        raise DatasetError(f"{NAME}: labels_frame must be one of {LABELS_FRAMES}, got {labels_frame!r}")
+        raise DatasetError(f"{NAME}: {common.option_key('labels_frame')} must be one of {LABELS_FRAMES}, "
+                           f"got {labels_frame!r}")
     root = common.resolve_root(NAME, root, ("data",), LAYOUT, URL, nested=("EgoDexter",))
     if labels_frame == "depth":
         R, t = EXTRINSIC_DEPTH_TO_COLOR[:, :3], EXTRINSIC_DEPTH_TO_COLOR[:, 3]
@@ -99,16 +100,20 @@ def read(
         seq_dir = os.path.join(root, "data", seq)
         label_file = os.path.join(seq_dir, f"{label_prefix}annotation.txt_3D.txt")
         if not os.path.isfile(label_file):
-            raise DatasetError(f"{NAME}: label file {label_file!r} not found; expected data/<Seq>/"
-                               f"annotation.txt_3D.txt for every sequence {SEQUENCES} (layout:\n{LAYOUT})")
-        raw = common.parse_point_lines(label_file, dims=3, dataset=NAME)  # (N, 5, 3)
+            prefix = f" (label_prefix={label_prefix!r}, {common.option_key('label_prefix')})" if label_prefix else ""
+            raise DatasetError(f"{NAME}: label file {label_file!r} not found{prefix}; expected data/<Seq>/"
+                               f"{label_prefix}annotation.txt_3D.txt for every sequence {SEQUENCES} "
+                               f"(layout:\n{LAYOUT}). Re-extract the dataset from {URL}.")
+        raw = common.parse_point_lines(label_file, dims=3, dataset=NAME, url=URL)  # (N, 5, 3)
         n = raw.shape[0]
         tips_valid = np.isfinite(raw).all(-1) & (raw[..., 2] > 0)  # z > 0 rejects the 0 and -1 markers
         tips_raw = np.where(tips_valid[..., None], raw, 0.0)
         joints3d, joints2d, valid = common.tips_to_joints(tips_raw @ R.T + t, tips_valid, K_COLOR)
 
         uv_file = os.path.join(seq_dir, "annotation.txt")
-        uv_depth, uv_valid = common.read_tip_uv(uv_file, n, label_file, NAME, missing=lambda uv: (uv == -1).any(-1))
+        uv_depth, uv_valid = common.read_tip_uv(
+            uv_file, n, label_file, NAME, missing=lambda uv: (uv == -1).any(-1), url=URL
+        )
 
         color_dir = os.path.join(seq_dir, "color")
         names = _sorted_images(color_dir)

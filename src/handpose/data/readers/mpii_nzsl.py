@@ -59,9 +59,12 @@ def load_hand_json(path: str) -> dict:
     try:
         with open(path, encoding="utf-8") as f:
             data = json.load(f)
-    except (OSError, ValueError) as e:
-        raise DatasetError(f"{NAME}: {path!r} is not a readable JSON file ({e}); expected the CMU hand_labels "
-                           "format with keys hand_pts (21x3), is_left, head_size, …") from e
+    except OSError as e:
+        raise DatasetError(f"{NAME}: cannot read annotation file {path!r} ({e}); restore it or re-extract "
+                           f"hand_labels.zip from {URL}") from e
+    except ValueError as e:  # JSONDecodeError, UnicodeDecodeError
+        raise common.corrupt_file(NAME, path, e, "a CMU hand_labels JSON object with the keys hand_pts (21x3), "
+                                  "is_left and head_size", URL) from e
     if not isinstance(data, dict) or "hand_pts" not in data or "is_left" not in data:
         keys = sorted(data) if isinstance(data, dict) else type(data).__name__
         raise DatasetError(f"{NAME}: {path!r}: expected keys 'hand_pts' (21x3) and 'is_left' (0/1), got {keys}")
@@ -115,7 +118,9 @@ def read(
         in_val = [common.hash_fraction(image_key(s)) < val_fraction for s in stems]
         stems = [s for s, v in zip(stems, in_val, strict=True) if v == (split == "val")]
         if split == "val" and not stems:
-            raise DatasetError(f"{NAME}: split 'val' is empty with val_fraction={val_fraction}; pass a larger one")
+            raise DatasetError(f"{NAME}: split 'val' is empty with val_fraction={val_fraction}; set a larger "
+                               f"{common.option_key('val_fraction')}, or data.val_split=null to train without "
+                               "validation")
 
     check = common.ImageCheck(NAME, skip_missing_images, logger)
     paths = [os.path.join(split_dir, s + ".jpg") for s in stems]

@@ -66,14 +66,14 @@ HANDS = ("dominant", "both")
 def load_annotations(path: str) -> dict[int, dict[str, np.ndarray]]:
     """Load and validate ``anno_<split>.pickle`` → ``{id: {"xyz": (42, 3), "uv_vis": (42, 3), "K": (3, 3)}}``."""
     if not os.path.isfile(path):
-        raise DatasetError(f"{NAME}: annotation file {path!r} not found; re-extract RHD_v1-1.zip (each split folder "
-                           "holds anno_<split>.pickle next to color/, depth/, mask/).")
+        raise DatasetError(f"{NAME}: annotation file {path!r} not found; re-extract RHD_v1-1.zip from {URL} (each "
+                           "split folder holds anno_<split>.pickle next to color/, depth/, mask/).")
     try:
         with open(path, "rb") as f:
             anno = pickle.load(f, encoding="latin1")
     except Exception as e:  # unpickling errors come in many types (UnpicklingError, EOFError, ValueError, ...)
-        raise DatasetError(f"{NAME}: {path!r} is not a readable pickle ({type(e).__name__}: {e}); expected the "
-                           "official dict {sample_id: {'xyz', 'uv_vis', 'K'}}.") from e
+        raise common.corrupt_file(NAME, path, e, "the official pickled dict {sample_id: {'xyz', 'uv_vis', 'K'}}",
+                                  URL) from e
     if not isinstance(anno, dict) or not anno:
         raise DatasetError(f"{NAME}: {path!r} holds a {type(anno).__name__}; expected a non-empty dict "
                            "{sample_id: {'xyz': (42,3), 'uv_vis': (42,3), 'K': (3,3)}}.")
@@ -144,7 +144,8 @@ def read(
     """
     common.check_split(NAME, split, SPLITS)
     if hands not in HANDS:
-        raise DatasetError(f"{NAME}: hands must be one of {HANDS}, got {hands!r}")
+        raise DatasetError(f"{NAME}: {common.option_key('hands')} (or data.split_reader_options.{split}.hands) must "
+                           f"be one of {HANDS}, got {hands!r}")
     val_fraction = common.check_fraction(NAME, "val_fraction", val_fraction)
     folder = "evaluation" if split == "test" else "training"
     root = common.resolve_root(NAME, root, (folder,), LAYOUT, URL, nested=("RHD_published_v2",))
@@ -160,7 +161,8 @@ def read(
         n_val = int(round(val_fraction * len(ids)))
         if split == "val" and n_val == 0:
             raise DatasetError(f"{NAME}: split 'val' is empty (val_fraction={val_fraction} of {len(ids)} training "
-                               "ids); pass a larger val_fraction")
+                               f"ids); set a larger {common.option_key('val_fraction')}, or data.val_split=null to "
+                               "train without validation")
         ids = ids[len(ids) - n_val :] if split == "val" else ids[: len(ids) - n_val]
 
     check = common.ImageCheck(NAME, skip_missing_images, logger)

@@ -103,20 +103,22 @@ def palm_to_wrist(joints: np.ndarray, rule: str = "ring_mcp") -> np.ndarray:
         return 2.0 * palm - joints[..., 13, :]
     if rule == "middle_mcp_2.2":
         return joints[..., 9, :] + 2.2 * (palm - joints[..., 9, :])
-    raise DatasetError(f"{NAME}: wrist_rule must be one of {WRIST_RULES}, got {rule!r}")
+    raise DatasetError(f"{NAME}: {common.option_key('wrist_rule')} must be one of {WRIST_RULES}, got {rule!r}")
 
 
 def load_hand_para(path: str) -> np.ndarray:
     """Read ``handPara`` from an STB label file → ``(N, 21, 3)`` float64 mm in raw joint order."""
     if not os.path.isfile(path):
         raise DatasetError(f"{NAME}: label file {path!r} not found; expected one per sequence and camera rig "
-                           f"(labels/<sequence>_SK.mat and _BB.mat). Re-extract the labels folder.")
+                           f"(labels/<sequence>_SK.mat and _BB.mat). Re-extract the labels folder (from {URL}).")
     try:
         mat = scipy.io.loadmat(path)
-    except Exception as e:  # scipy raises several types (MatReadError, ValueError, NotImplementedError for v7.3)
-        raise DatasetError(
-            f"{NAME}: {path!r} is not a readable MATLAB v5 .mat file ({type(e).__name__}: {e}); expected the "
-            "official label file with variable 'handPara' of shape (3, 21, N)."
+    except NotImplementedError as e:  # scipy's answer to a MATLAB v7.3 (HDF5) file
+        raise DatasetError(f"{NAME}: {path!r} is a MATLAB v7.3 file ({e}); expected the official MATLAB v5 label "
+                           f"file with the variable 'handPara' of shape (3, 21, N). Use the labels from {URL}.") from e
+    except Exception as e:  # a cut or damaged file: MatReadError, OSError, IndexError, ValueError, zlib.error, ...
+        raise common.corrupt_file(
+            NAME, path, e, "a MATLAB v5 .mat file with the variable 'handPara' of shape (3, 21, N) in mm", URL
         ) from e
     if "handPara" not in mat:
         keys = sorted(k for k in mat if not k.startswith("__"))
@@ -173,14 +175,15 @@ def read(
     """
     common.check_split(NAME, split, SPLITS)
     if camera not in CAMERAS:
-        raise DatasetError(f"{NAME}: camera must be one of {tuple(CAMERAS)}, got {camera!r}")
+        raise DatasetError(f"{NAME}: {common.option_key('camera')} must be one of {tuple(CAMERAS)}, got {camera!r}")
     if wrist_rule not in WRIST_RULES:
-        raise DatasetError(f"{NAME}: wrist_rule must be one of {WRIST_RULES}, got {wrist_rule!r}")
-    if not 0.0 <= float(val_fraction) < 1.0:
-        raise DatasetError(f"{NAME}: val_fraction must be in [0, 1), got {val_fraction!r}")
+        raise DatasetError(f"{NAME}: {common.option_key('wrist_rule')} must be one of {WRIST_RULES}, got "
+                           f"{wrist_rule!r}")
+    val_fraction = common.check_fraction(NAME, "val_fraction", val_fraction)
     if split == "val" and val_fraction == 0:
-        raise DatasetError(f"{NAME}: split 'val' is empty because val_fraction=0 (every B2–B6 frame trains); pass "
-                           f"e.g. val_fraction={DEFAULT_VAL_FRACTION}")
+        raise DatasetError(f"{NAME}: split 'val' is empty because {common.option_key('val_fraction')} is 0 (every "
+                           f"B2–B6 frame trains); set it to e.g. {DEFAULT_VAL_FRACTION}, or data.val_split=null to "
+                           "train without validation")
     sequences = TEST_SEQUENCES if split == "test" else TRAIN_SEQUENCES
     root = common.resolve_root(NAME, root, ("images", "labels"), LAYOUT, URL, nested=("STB",))
 
