@@ -18,6 +18,9 @@ trace time). If the dynamo export still fails, the TorchScript exporter (``dynam
 Command line::
 
     python -m handpose.export --ckpt RUN/generator/checkpoints/best.ckpt --out model.onnx [--image-size N] [--check]
+
+A missing checkpoint, a file that is not a handpose stage checkpoint or a non-positive size stops it with one
+``error: ...`` line and exit status 2 (``HANDPOSE_VERBOSE=1`` shows the traceback).
 """
 
 from __future__ import annotations
@@ -35,7 +38,9 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from handpose.stages import HandPoseStage, stage_class_for
+from handpose.errors import ConfigError
+from handpose.stages import HandPoseStage, read_checkpoint, stage_class_for  # noqa: F401 - stage_class_for re-exported
+from handpose.utils.cli import run_cli
 
 # Named explicitly: under ``python -m handpose.export`` ``__name__`` is ``"__main__"``.
 log = logging.getLogger("handpose.export")
@@ -257,24 +262,18 @@ def check_onnx(
 
 
 def load_stage(ckpt: str, map_location: str = "cpu") -> HandPoseStage:
-    """Rebuild the stage saved in a Lightning checkpoint (``weights_only=True``) in eval mode."""
-    if not os.path.isfile(ckpt):
-        raise FileNotFoundError(
-            f"checkpoint {ckpt!r} does not exist; pass a stage checkpoint such as RUN/generator/checkpoints/best.ckpt"
-        )
-    checkpoint = torch.load(ckpt, map_location=map_location, weights_only=True)
-    if not isinstance(checkpoint, dict) or "state_dict" not in checkpoint:
-        raise ValueError(
-            f"checkpoint {ckpt!r} has no 'state_dict'; expected a Lightning checkpoint of a handpose stage"
-        )
-    hparams = dict(checkpoint.get("hyper_parameters") or {})
-    cls = stage_class_for(hparams, checkpoint.get("handpose_stage"))
+    """Rebuild the stage saved in a Lightning checkpoint (``weights_only=True``) in eval mode.
+
+    A missing file raises :class:`~handpose.stages.MissingCheckpointError` (also a ``FileNotFoundError``), a file
+    that is not a handpose stage checkpoint :class:`~handpose.stages.CheckpointError`; both name the file.
+    """
+    cls, _ = read_checkpoint(ckpt, "--ckpt")
     log.info("%s: hyper-parameters match %s", ckpt, cls.__name__)
     stage = cls.load_from_checkpoint(ckpt, map_location=map_location, weights_only=True)
     return stage.eval()
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def _main(argv: Sequence[str] | None) -> int:
     parser = argparse.ArgumentParser(prog="python -m handpose.export", description=__doc__.split("\n\n")[0])
     parser.add_argument("--ckpt", required=True, help="stage checkpoint, e.g. RUN/generator/checkpoints/best.ckpt")
     parser.add_argument("--out", required=True, help="ONNX file to write")
@@ -285,13 +284,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--check", action="store_true", help="compare ONNX Runtime with PyTorch after export")
     parser.add_argument("--atol", type=float, default=1e-4, help="tolerance of --check (mm and px)")
     args = parser.parse_args(argv)
+    for option, value in (("--image-size", args.image_size), ("--batch-size", args.batch_size)):
+        if value is not None and value < 1:
+            raise ConfigError(f"{option} must be a positive number of pixels / samples, got {value}")
     # INFO for this module only: the exporters' own INFO logging is pages of graph-rewrite chatter.
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     log.setLevel(logging.INFO)
-    try:
-        stage = load_stage(args.ckpt)
-    except (FileNotFoundError, ValueError) as err:
-        parser.exit(2, f"error: {err}\n")
+    stage = load_stage(args.ckpt)
     image_size = args.image_size or int(stage.hparams.get("image_size", 128))
     out = export_onnx(stage, args.out, image_size, args.batch_size, args.opset, args.exporter)
     print(f"wrote {out} ({type(stage).__name__}, {image_size}x{image_size}, exporter: {onnx_exporter_used(out)})")
@@ -299,6 +298,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         diff = check_onnx(stage, out, image_size, batch_size=args.batch_size or 2, atol=args.atol)
         print(f"check: max |onnxruntime - torch| = {diff:.3g} (atol {args.atol:g})")
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """The command line; a problem with the given files (missing or foreign checkpoint, bad sizes) prints one
+    ``error: ...`` line and exits with status 2 (:func:`handpose.utils.cli.run_cli`), like argparse's usage errors."""
+    return run_cli(lambda: _main(argv))
 
 
 if __name__ == "__main__":

@@ -1,4 +1,10 @@
-"""Decoding images with a clear error when a file is missing or unreadable."""
+"""Decoding images with a clear error when a file is missing or unreadable.
+
+:func:`load_image` is what every reader's samples go through: a missing or undecodable file raises
+:class:`~handpose.data.record.DatasetError` naming it, so training stops on a broken dataset. :func:`image_problem`
+is the stricter check ``predict`` uses to skip pictures instead: it also finds *truncated* files, which OpenCV
+decodes with only a warning (the missing rows come out grey).
+"""
 
 from __future__ import annotations
 
@@ -24,3 +30,39 @@ def load_image(path: str) -> np.ndarray:
     if image.shape[2] == 4:
         return cv2.cvtColor(image, cv2.COLOR_BGRA2RGB)
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def image_problem(path: str) -> str | None:
+    """Why ``path`` cannot be used as a picture, or None when it decodes completely.
+
+    The file is decoded in full with Pillow, which raises on a truncated JPEG or PNG (a JPEG cut anywhere, even
+    just its end-of-image marker FF D9, leaves the decoder short of data), with truncated images *not* tolerated
+    whatever ``PIL.ImageFile.LOAD_TRUNCATED_IMAGES`` says elsewhere; then OpenCV, which reads the pixels later,
+    must decode it too. Returns a short reason: ``"missing"``, ``"empty file"``, ``"truncated (...)"``,
+    ``"not an image (...)"`` or ``"OpenCV cannot decode it"``.
+    """
+    from PIL import Image, ImageFile, UnidentifiedImageError
+
+    if not os.path.isfile(path):
+        return "missing"
+    if os.path.getsize(path) == 0:
+        return "empty file"
+    tolerant = ImageFile.LOAD_TRUNCATED_IMAGES
+    ImageFile.LOAD_TRUNCATED_IMAGES = False
+    try:
+        with Image.open(path) as im:
+            im.load()
+    except UnidentifiedImageError:
+        return "not an image (unknown format or corrupt header)"
+    except (OSError, SyntaxError, ValueError, EOFError) as exc:
+        text = str(exc).strip() or type(exc).__name__
+        if "truncated" in text.lower() or isinstance(exc, EOFError):
+            detail = text.replace("image file is truncated", "").strip(" ()")
+            return f"truncated ({detail})" if detail else "truncated"
+        return f"not an image ({text})"
+    finally:
+        ImageFile.LOAD_TRUNCATED_IMAGES = tolerant
+    image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
+    if image is None or image.size == 0:
+        return "OpenCV cannot decode it"
+    return None
