@@ -225,8 +225,9 @@ class HandDataModule(L.LightningDataModule):
     def train_dataloader(self) -> DataLoader:
         return self._loader("train", shuffle=True)
 
-    def val_dataloader(self) -> DataLoader:
-        return self._loader("val", shuffle=False)
+    def val_dataloader(self) -> DataLoader | list:
+        # data.val_split=null: train without validation (the stage then hands on its last checkpoint)
+        return self._loader("val", shuffle=False) if self.hparams.val_split else []
 
     def test_dataloader(self) -> DataLoader:
         return self._loader("test", shuffle=False)

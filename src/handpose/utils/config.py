@@ -50,13 +50,15 @@ def task_name() -> str:
 
 def run_dir(resume: str | None, new_dir: str) -> str:
     """``${handpose_run_dir:${resume},NEW}``: Hydra's run folder — the resumed run's own folder, else ``NEW``."""
-    return str(Path(str(resume)).expanduser().resolve()) if resume else str(new_dir)
+    if resume and (Path(str(resume)).expanduser() / ".hydra" / "config.yaml").is_file():
+        return str(Path(str(resume)).expanduser().resolve())
+    return str(new_dir)  # (not a run folder: the entry point says so)
 
 
 def hydra_subdir(resume: str | None) -> str:
     """``${handpose_hydra_subdir:${resume}}``: where Hydra saves the composed config. A resumed run keeps the
     original ``.hydra/`` (the config it resumes with) and records the resume command in ``.hydra/resume_<time>``."""
-    if not resume:
+    if not resume or not (Path(str(resume)).expanduser() / ".hydra" / "config.yaml").is_file():
         return ".hydra"
     import time
 
