@@ -17,11 +17,15 @@ The output is an unbounded score ``(B,)`` (no sigmoid): larger means "more real"
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import nn
 from torch.nn.utils.parametrizations import spectral_norm
 
+from handpose.errors import ConfigError
 from handpose.hand import skeleton
+from handpose.utils.schema import select_options
 
 CRITIC_KINDS = ("multi", "single")
 LEAKY_SLOPE = 0.2
@@ -199,19 +203,22 @@ class SingleSourceCritic(nn.Module):
         return self.head(self.pose_stream((pose / self.coord_scale_mm).flatten(1))).squeeze(-1)
 
 
-def build_critic(kind: str, feature_dim: int, **kwargs) -> nn.Module:
+#: The critic classes by kind (``model.critic``).
+CRITIC_CLASSES: dict[str, type[nn.Module]] = {"multi": MultiSourceCritic, "single": SingleSourceCritic}
+
+
+def build_critic(kind: str, feature_dim: int, *, options_key: str = "critic_options", **kwargs: Any) -> nn.Module:
     """The critic by name: ``"multi"`` → ``MultiSourceCritic``, ``"single"`` → ``SingleSourceCritic``.
 
     ``kwargs`` go to the constructor. For ``"single"`` the multi-source-only keys (``kcs_hidden``,
-    ``feature_hidden``, ``kcs_triu``) are dropped, so one critic config serves both kinds of the ablation.
+    ``feature_hidden``, ``kcs_triu``) are dropped, so one critic config serves both kinds of the ablation; any other
+    key is a :class:`~handpose.errors.ConfigError` naming ``<options_key>.<key>`` (the stage passes the full config
+    path, ``stage.adversarial.module.critic_options``), the allowed keys and the closest one.
     """
-    if kind == "multi":
-        return MultiSourceCritic(feature_dim, **kwargs)
-    if kind == "single":
-        for key in ("kcs_hidden", "feature_hidden", "kcs_triu"):
-            kwargs.pop(key, None)
-        return SingleSourceCritic(feature_dim, **kwargs)
-    raise ValueError(
-        f"build_critic: kind must be one of {CRITIC_KINDS}, got {kind!r} "
-        "(the critic kind in the model config; 'single' is the pose-only ablation)"
-    )
+    if kind not in CRITIC_CLASSES:
+        raise ConfigError(
+            f"build_critic: kind must be one of {CRITIC_KINDS}, got {kind!r} "
+            "(the critic kind in the model config; 'single' is the pose-only ablation)"
+        )
+    options = select_options(kwargs, CRITIC_CLASSES, kind, options_key, fixed=("feature_dim",))
+    return CRITIC_CLASSES[kind](feature_dim, **options)

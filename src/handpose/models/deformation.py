@@ -7,11 +7,15 @@ layer), so stage II begins exactly at the stage-I prior (a choice of this projec
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import nn
 
+from handpose.errors import ConfigError
 from handpose.hand import skeleton
 from handpose.models.graph import GraphConv, GraphResBlock, NodeNorm, make_activation
+from handpose.utils.schema import select_options
 
 DEFORMATION_KINDS = ("gcn", "fc")
 
@@ -182,20 +186,24 @@ class DeformationFC(nn.Module):
         return delta.view(-1, skeleton.NUM_JOINTS, 3)
 
 
-def build_deformation(kind: str, feature_dim: int, **kwargs) -> nn.Module:
+#: The deformation classes by kind (``model.deformation``).
+DEFORMATION_CLASSES: dict[str, type[nn.Module]] = {"gcn": DeformationGCN, "fc": DeformationFC}
+
+
+def build_deformation(
+    kind: str, feature_dim: int, *, options_key: str = "deformation_options", **kwargs: Any
+) -> nn.Module:
     """The deformation module by name: ``"gcn"`` → ``DeformationGCN``, ``"fc"`` → ``DeformationFC``.
 
     ``kwargs`` go to the constructor (e.g. ``hidden``, ``num_blocks`` / ``num_layers``, ``norm``). Keys that only
-    the other kind takes are dropped, so one config serves both sides of the ablation (as ``build_critic`` does).
+    the other kind takes are dropped, so one config serves both sides of the ablation (as ``build_critic`` does); any
+    other key is a :class:`~handpose.errors.ConfigError` naming ``<options_key>.<key>`` (the stages pass the full
+    config path, e.g. ``stage.generator.module.deformation_options``), the allowed keys and the closest one.
     """
-    if kind == "gcn":
-        kwargs.pop("num_layers", None)
-        return DeformationGCN(feature_dim, **kwargs)
-    if kind == "fc":
-        for key in ("num_blocks", "adjacency", "output_norm"):
-            kwargs.pop(key, None)
-        return DeformationFC(feature_dim, **kwargs)
-    raise ValueError(
-        f"build_deformation: kind must be one of {DEFORMATION_KINDS}, got {kind!r} "
-        "(the deformation kind in the model config; 'fc' is the FC ablation)"
-    )
+    if kind not in DEFORMATION_CLASSES:
+        raise ConfigError(
+            f"build_deformation: kind must be one of {DEFORMATION_KINDS}, got {kind!r} "
+            "(the deformation kind in the model config; 'fc' is the FC ablation)"
+        )
+    options = select_options(kwargs, DEFORMATION_CLASSES, kind, options_key, fixed=("feature_dim",))
+    return DEFORMATION_CLASSES[kind](feature_dim, **options)

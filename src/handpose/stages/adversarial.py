@@ -41,7 +41,9 @@ class AdversarialStage(GeneratorStage):
         critic_lr, critic_betas: the critic's Adam.
         n_critic: critic steps per generator step (per batch).
         gradient_clip: max gradient norm for both optimisers (0 disables), applied through ``self.clip_gradients``.
-        max_bad_steps: consecutive non-finite losses tolerated (the step is skipped) before training stops.
+        max_bad_steps: consecutive non-finite losses of one optimiser that are tolerated (that optimiser's step is
+            skipped); the next one stops training with a ``FloatingPointError``. The critic and the generator count
+            separately: a finite critic loss does not excuse a generator that only produces non-finite losses.
     """
 
     stage_name = "adversarial"
@@ -64,38 +66,71 @@ class AdversarialStage(GeneratorStage):
         if n_critic < 1:
             raise ValueError(f"n_critic must be ≥ 1, got {n_critic}")
         self.automatic_optimization = False
-        self.critic = build_critic(critic, self.prior.feature_dim, **(critic_options or {}))
+        self.critic = build_critic(
+            critic, self.prior.feature_dim, options_key=f"stage.{self.stage_name}.module.critic_options",
+            **(critic_options or {}),
+        )  # fmt: skip
         # Schedule state, saved in checkpoints so a resumed run continues the same critic schedule.
         self.critic_steps = 0
         self.generator_steps = 0
-        self.bad_steps = 0
+        # Consecutive non-finite losses, one counter per optimiser (see _finite).
+        self.bad_steps_by_optimizer = {name: 0 for name in self.OPTIMIZERS}
+
+    #: The optimisers, in the order of ``configure_optimizers`` (and of their schedulers).
+    OPTIMIZERS = ("generator", "critic")
+
+    @property
+    def bad_steps(self) -> int:
+        """The longest current run of non-finite losses over both optimisers."""
+        return max(self.bad_steps_by_optimizer.values())
 
     def configure_optimizers(self) -> Any:
         gen = self._generator_optimizer()
         crit = torch.optim.Adam(self.critic.parameters(), lr=self.hparams.critic_lr, betas=tuple(self.hparams.critic_betas))
         # The order is part of the checkpoint format (states are restored by position): never change it.
-        scheds = self._cosine_schedulers([gen, crit])
+        # A budget in steps gives each optimiser a cosine over its own steps: 1 generator + n_critic critic per batch.
+        scheds = self._cosine_schedulers([gen, crit], steps_per_batch=[1, self.hparams.n_critic])
         return ([gen, crit], scheds) if scheds else [gen, crit]
 
     def _finite(self, loss: Tensor, what: str, batch_idx: int) -> bool:
+        """True for a finite loss (resets ``what``'s counter); False for a non-finite one, whose step is skipped,
+        until ``what`` (``"generator"`` or ``"critic"``) has had more than ``max_bad_steps`` of them in a row."""
         if torch.isfinite(loss):
-            self.bad_steps = 0
+            self.bad_steps_by_optimizer[what] = 0
             return True
-        self.bad_steps += 1
-        log.warning("non-finite %s loss at epoch %d batch %d: step skipped (%d in a row)", what, self.current_epoch, batch_idx, self.bad_steps)
-        if self.bad_steps > self.hparams.max_bad_steps:
+        count = self.bad_steps_by_optimizer[what] = self.bad_steps_by_optimizer[what] + 1
+        limit = self.hparams.max_bad_steps
+        log.warning("non-finite %s loss at epoch %d batch %d: %s step skipped (%d in a row, max_bad_steps=%d)", what,
+                    self.current_epoch, batch_idx, what, count, limit)  # fmt: skip
+        if count > limit:
+            rates = "critic_lr" if what == "critic" else "lr or lambda_wass"
             raise FloatingPointError(
-                f"{self.bad_steps} non-finite losses in a row ({what}); lower lr/critic_lr or lambda_wass "
-                "(the last checkpoint is kept)"
+                f"stage {self.stage_name}: {count} non-finite {what} losses in a row (the {what} optimiser's steps "
+                f"were skipped; max_bad_steps={limit} are tolerated), the last at epoch {self.current_epoch} batch "
+                f"{batch_idx}; lower stage.{self.stage_name}.module.{rates} (the last checkpoint is kept)"
             )
         return False
 
-    def _step(self, opt: Any, loss: Tensor) -> None:
+    def _step(self, opt: Any, loss: Tensor, which: str) -> None:
+        """One step of optimiser ``which`` (``"generator"`` or ``"critic"``), and of its per-step LR schedule."""
         opt.zero_grad(set_to_none=True)
         self.manual_backward(loss)
         if self.hparams.gradient_clip > 0:
             self.clip_gradients(opt, gradient_clip_val=self.hparams.gradient_clip, gradient_clip_algorithm="norm")
         opt.step()
+        if self.lr_interval == "step":
+            scheds = self._schedulers()
+            if scheds:
+                scheds[self.OPTIMIZERS.index(which)].step()
+
+    def _schedulers(self) -> list[Any]:
+        try:
+            sched = self.lr_schedulers()
+        except Exception:  # noqa: BLE001 - not attached to a trainer (unit tests drive the updates directly)
+            return []
+        if sched is None:
+            return []
+        return list(sched) if isinstance(sched, list) else [sched]
 
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         gen_opt, critic_opt = self.optimizers()
@@ -118,7 +153,7 @@ class AdversarialStage(GeneratorStage):
             for _ in range(self.hparams.n_critic):
                 loss = wasserstein_critic_loss(self.critic(real, real_features), self.critic(fake, fake_features))
                 if self._finite(loss, "critic", batch_idx):
-                    self._step(critic_opt, loss)
+                    self._step(critic_opt, loss, "critic")
                     self.critic_steps += 1
         self.log("train/critic_loss", loss.detach(), on_step=True, on_epoch=True, batch_size=len(real))
         self.log("train/wasserstein", -loss.detach(), on_step=True, on_epoch=True, prog_bar=True, batch_size=len(real))
@@ -138,7 +173,7 @@ class AdversarialStage(GeneratorStage):
         if self._finite(loss, "generator", batch_idx):
             self.critic.requires_grad_(False)  # no wasted critic gradients; its optimiser would not use them anyway
             try:
-                self._step(gen_opt, loss)
+                self._step(gen_opt, loss, "generator")
             finally:
                 self.critic.requires_grad_(True)
             self.generator_steps += 1
@@ -148,20 +183,23 @@ class AdversarialStage(GeneratorStage):
         return loss.detach()
 
     def on_train_epoch_end(self) -> None:
-        sched = self.lr_schedulers()
-        if sched is not None:
-            for s in sched if isinstance(sched, list) else [sched]:
+        if self.lr_interval == "epoch":  # per-step schedules are stepped with their optimiser (_step)
+            for s in self._schedulers():
                 s.step()
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         super().on_save_checkpoint(checkpoint)
         checkpoint["critic_schedule"] = {"critic_steps": self.critic_steps, "generator_steps": self.generator_steps, "bad_steps": self.bad_steps}
+        checkpoint["non_finite_steps"] = dict(self.bad_steps_by_optimizer)
 
     def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         state = checkpoint.get("critic_schedule", {})
         self.critic_steps = int(state.get("critic_steps", 0))
         self.generator_steps = int(state.get("generator_steps", 0))
-        self.bad_steps = int(state.get("bad_steps", 0))
+        # checkpoints written before the per-optimiser counters hold one shared count: it applies to both
+        shared = int(state.get("bad_steps", 0))
+        counts = checkpoint.get("non_finite_steps") or {}
+        self.bad_steps_by_optimizer = {name: int(counts.get(name, shared)) for name in self.OPTIMIZERS}
 
     @staticmethod
     def optimizer_steps_per_batch(n_critic: int) -> int:

@@ -7,6 +7,8 @@ A stage's hyper-parameters are primitives only (numbers, strings, lists, dicts),
 from __future__ import annotations
 
 import logging
+import math
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -230,8 +232,9 @@ class HandPoseStage(L.LightningModule):
     def _guard_finite(self, loss: Tensor, batch_idx: int) -> None:
         if not torch.isfinite(loss):
             raise FloatingPointError(
-                f"{type(self).__name__}: non-finite loss {loss.item()} at epoch {self.current_epoch}, batch {batch_idx}; "
-                "lower the learning rate or check the input data (the last checkpoint is kept)"
+                f"stage {getattr(self, 'stage_name', type(self).__name__)}: non-finite loss {loss.item()} at epoch "
+                f"{self.current_epoch}, batch {batch_idx}; lower the learning rate or check the input data (the last "
+                "checkpoint is kept)"
             )
 
     # -- evaluation --------------------------------------------------------------------------------------------
@@ -300,24 +303,70 @@ class HandPoseStage(L.LightningModule):
         scheds = self._cosine_schedulers([opt])
         if not scheds:
             return opt
-        return {"optimizer": opt, "lr_scheduler": {"scheduler": scheds[0], "interval": "epoch"}}
+        # "step": Lightning steps it after every optimiser step (a budget in steps); "epoch": after every epoch.
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": scheds[0], "interval": self.lr_interval}}
 
     def _generator_optimizer(self) -> torch.optim.Optimizer:
         hp = self.hparams
         return torch.optim.Adam(self.generator_parameters(), lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
 
-    def _cosine_schedulers(self, optimizers: list[torch.optim.Optimizer]) -> list[Any]:
-        """Per-epoch cosine decay to 2 % of each optimiser's LR over ``max_epochs``; ``[]`` for ``scheduler=none``."""
+    #: How the cosine schedule steps: ``"epoch"`` (over ``max_epochs``) or ``"step"`` (over the optimiser steps of a
+    #: budget in steps, ``trainer.max_steps``); set by :meth:`_cosine_schedulers`.
+    lr_interval: str = "epoch"
+
+    #: Where the cosine schedule ends, as a fraction of each optimiser's learning rate.
+    COSINE_FLOOR = 0.02
+
+    def _cosine_schedulers(
+        self, optimizers: list[torch.optim.Optimizer], steps_per_batch: list[int] | None = None
+    ) -> list[Any]:
+        """Cosine decay of each optimiser's LR to 2 % of it; ``[]`` for ``scheduler=none``.
+
+        With a budget in epochs, one step per epoch over ``max_epochs`` (``lr_interval="epoch"``). With a budget in
+        steps (``trainer.max_steps > 0``, what ``stage.<name>.max_batches`` sets), one step per optimiser step of that
+        optimiser, over the steps that optimiser takes within the budget (``lr_interval="step"``): ``global_step``,
+        which ``max_steps`` counts, advances by ``sum(steps_per_batch)`` per batch when the stage steps several
+        optimisers itself (stage III: 1 generator + ``n_critic`` critic steps), so optimiser ``i`` gets
+        ``budget · steps_per_batch[i] / sum(steps_per_batch)`` steps. A step past the end (a skipped step of another
+        optimiser lengthens the run) stays at the 2 % floor.
+        """
         if self.hparams.scheduler == "none":
             return []
-        epochs = int(self.trainer.max_epochs or -1)
-        if epochs < 1:  # a budget in steps/batches: the per-epoch cosine has no length; keep the LR constant
-            log.warning("scheduler=cosine needs max_epochs; training with a constant learning rate")
+        trainer = self.trainer
+        floor = self.COSINE_FLOOR
+        max_steps = int(getattr(trainer, "max_steps", -1) or -1)
+        if max_steps > 0:
+            per_batch = [int(n) for n in (steps_per_batch or [1] * len(optimizers))]
+            total = self._optimizer_step_budget(max_steps, sum(per_batch))
+            self.lr_interval = "step"
+            return [
+                torch.optim.lr_scheduler.LambdaLR(o, _cosine_factor(max(1, round(total * n / sum(per_batch))), floor))
+                for o, n in zip(optimizers, per_batch)
+            ]
+        epochs = int(trainer.max_epochs or -1)
+        if epochs < 1:  # no budget at all (max_epochs=-1 without max_steps): nothing to decay over
+            log.warning("scheduler=cosine needs max_epochs or max_steps; training with a constant learning rate")
             return []
+        self.lr_interval = "epoch"
         return [
-            torch.optim.lr_scheduler.CosineAnnealingLR(o, T_max=epochs, eta_min=o.param_groups[0]["lr"] * 0.02)
+            torch.optim.lr_scheduler.CosineAnnealingLR(o, T_max=epochs, eta_min=o.param_groups[0]["lr"] * floor)
             for o in optimizers
         ]
+
+    def _optimizer_step_budget(self, max_steps: int, steps_in_a_batch: int) -> int:
+        """The ``global_step`` count training will reach: ``max_steps``, or fewer when ``max_epochs`` ends it first."""
+        trainer = self.trainer
+        if self.automatic_optimization:
+            # Lightning's own estimate: min(max_steps, batches per epoch / accumulation × max_epochs)
+            return int(min(max_steps, trainer.estimated_stepping_batches))
+        epochs = trainer.max_epochs
+        if epochs is None or epochs < 1:
+            return max_steps
+        _ = trainer.estimated_stepping_batches  # loads the training data when it is not loaded yet
+        batches = trainer.num_training_batches
+        if not math.isfinite(batches):
+            return max_steps
+        return int(min(max_steps, int(batches) * epochs * steps_in_a_batch))
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         # Lets the evaluation CLI and the exporter pick the right class without guessing from hyper-parameters.
@@ -325,11 +374,109 @@ class HandPoseStage(L.LightningModule):
 
     # -- initialisation from an earlier stage --------------------------------------------------------------------
     def load_weights_from(self, checkpoint_path: str) -> None:
-        """Initialise from another stage's checkpoint: every parameter whose name and shape match is copied."""
-        state = torch.load(checkpoint_path, map_location="cpu", weights_only=True)["state_dict"]
-        own = self.state_dict()
+        """Initialise from another stage's checkpoint (``init_from``): every parameter whose name and shape match is
+        copied; the parts this stage adds (the deformation, the critic) keep their initialisation.
+
+        Raises:
+            MissingCheckpointError: no file at ``checkpoint_path`` (an :class:`~handpose.errors.InputFileError` and a
+                ``FileNotFoundError``).
+            CheckpointError: the file is not a readable Lightning checkpoint.
+            ConfigError: the checkpoint is of another architecture: tensors of a submodule both have differ in shape
+                or in name (the first few are listed, with the checkpoint's and this module's architecture).
+        """
+        from handpose.errors import ConfigError, InputFileError
+
+        try:  # the checkpoint errors of the evaluation CLI, where the package has them
+            from handpose.stages import CheckpointError, MissingCheckpointError
+        except ImportError:
+            CheckpointError = MissingCheckpointError = InputFileError  # noqa: N806
+
+        key = f"init_from={checkpoint_path!r}"
+        hint = (
+            "point init_from at a stage checkpoint of an earlier run (e.g. RUN/prior/checkpoints/best.ckpt) or set "
+            "init_from=null"
+        )
+        if not os.path.isfile(checkpoint_path):
+            what = "is a directory" if os.path.isdir(checkpoint_path) else "does not exist"
+            raise MissingCheckpointError(f"{key}: the file {what}; {hint}")
+        try:
+            ckpt = torch.load(checkpoint_path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # noqa: BLE001 - pickle, zip and torch errors alike: not a readable checkpoint
+            first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise CheckpointError(f"{key} is not a readable PyTorch checkpoint ({first}); {hint}") from exc
+        if not isinstance(ckpt, dict) or not isinstance(ckpt.get("state_dict"), dict):
+            raise CheckpointError(f"{key} is not a Lightning checkpoint (it has no 'state_dict'); {hint}")
+        state, own = ckpt["state_dict"], self.state_dict()
+        problem = _architecture_mismatch(state, own, dict(ckpt.get("hyper_parameters") or {}), dict(self.hparams))
+        if problem:
+            raise ConfigError(f"{key} does not fit this {type(self).__name__}: {problem}")
         matched = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
         if not any(k.startswith("prior.") for k in matched):
-            raise ValueError(f"init_from={checkpoint_path!r}: no prior-network weights match this stage's model")
+            raise ConfigError(f"{key}: no prior-network weights match this stage's model (no 'prior.*' tensors); "
+                              f"{hint}")  # fmt: skip
         self.load_state_dict(matched, strict=False)
         log.info("initialised %d/%d tensors from %s", len(matched), len(own), checkpoint_path)
+
+
+#: Hyper-parameters that decide a stage's tensors, compared when a checkpoint does not fit (``init_from``).
+ARCHITECTURE_KEYS = (
+    "backbone", "head_hidden", "hand_model", "deformation", "deformation_options", "critic", "critic_options",
+)  # fmt: skip
+
+
+def _architecture_mismatch(
+    state: dict[str, Any], own: dict[str, Tensor], ckpt_hparams: dict[str, Any], hparams: dict[str, Any], shown: int = 5
+) -> str | None:
+    """Why checkpoint tensors ``state`` do not fit a module with tensors ``own``, or None when they do.
+
+    They do not when a tensor both have differs in shape, when the checkpoint's backbone differs, or when a submodule
+    both have (``prior``, ``deform``, ``critic``) has tensors in the checkpoint that the module lacks (another
+    architecture of it). Submodules only one side has are fine: stage I initialises stage II's prior, and the
+    deformation starts from its own initialisation.
+    """
+
+    def shape(t: Any) -> tuple[int, ...]:
+        return tuple(getattr(t, "shape", ()))
+
+    differ = [(k, shape(v), shape(own[k])) for k, v in state.items() if k in own and shape(own[k]) != shape(v)]
+    shared = {k.split(".")[0] for k in state} & {k.split(".")[0] for k in own}
+    only_ckpt = [k for k in state if k not in own and k.split(".")[0] in shared]
+    only_model = [k for k in own if k not in state and k.split(".")[0] in shared]
+    arch = [
+        f"{k}={ckpt_hparams[k]!r} in the checkpoint vs {hparams.get(k)!r} here"
+        for k in ARCHITECTURE_KEYS
+        if k in ckpt_hparams and k in hparams and ckpt_hparams[k] != hparams[k]
+    ]
+    backbone_differs = "backbone" in ckpt_hparams and ckpt_hparams.get("backbone") != hparams.get("backbone")
+    if not (differ or only_ckpt or backbone_differs):
+        return None
+    parts = []
+    if differ:
+        listed = "; ".join(f"{k}: checkpoint {a} vs model {b}" for k, a, b in differ[:shown])
+        more = f" (and {len(differ) - shown} more)" if len(differ) > shown else ""
+        parts.append(f"{len(differ)} tensors differ in shape: {listed}{more}")
+    if only_ckpt:
+        more = f" (and {len(only_ckpt) - shown} more)" if len(only_ckpt) > shown else ""
+        parts.append(f"{len(only_ckpt)} tensors are only in the checkpoint: {', '.join(only_ckpt[:shown])}{more}")
+    if only_model and (differ or only_ckpt):
+        parts.append(f"{len(only_model)} tensors of this model are not in the checkpoint")
+    if arch:
+        arch_text = "; ".join(arch)
+    elif "backbone" in ckpt_hparams:
+        arch_text = f"backbone={ckpt_hparams['backbone']!r} in the checkpoint vs {hparams.get('backbone')!r} here"
+    else:
+        arch_text = f"the checkpoint records no hyper-parameters; this module: backbone={hparams.get('backbone')!r}"
+    return (
+        ". ".join(parts) + f". Architectures: {arch_text}. Initialise from a checkpoint of the same architecture, or "
+        "set this stage's model to the checkpoint's (e.g. model.backbone)"
+    )
+
+
+def _cosine_factor(total: int, floor: float) -> Any:
+    """``LambdaLR`` factor of a cosine from 1 at step 0 to ``floor`` at step ``total``, ``floor`` after it."""
+
+    def factor(step: int) -> float:
+        t = min(step, total) / total
+        return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+    return factor

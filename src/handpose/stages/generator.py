@@ -20,7 +20,9 @@ class GeneratorStage(HandPoseStage):
 
     Args (beyond :class:`~handpose.stages.base.HandPoseStage`):
         deformation: ``"gcn"`` (the paper's residual GCN) or ``"fc"`` (the fully connected ablation).
-        deformation_options: keyword arguments of the deformation module (``hidden``, ``num_blocks``, ``norm``...).
+        deformation_options: keyword arguments of the deformation module (``hidden``, ``num_blocks``, ``norm``...);
+            a key that neither deformation kind takes is a :class:`~handpose.errors.ConfigError` (keys of the other
+            kind only are ignored, so one config serves both sides of the ablation).
         freeze_prior: train the deformation only, keeping the stage-I network exactly as loaded: its parameters get
             no gradients and no optimiser slot, and it stays in eval mode throughout training (BatchNorm normalises
             with, and never updates, its running statistics; dropout is off), see :meth:`train`.
@@ -45,7 +47,10 @@ class GeneratorStage(HandPoseStage):
     ) -> None:
         super().__init__(*args, **kwargs)
         self.save_hyperparameters()
-        self.deform = build_deformation(deformation, self.prior.feature_dim, **(deformation_options or {}))
+        self.deform = build_deformation(
+            deformation, self.prior.feature_dim, options_key=f"stage.{self.stage_name}.module.deformation_options",
+            **(deformation_options or {}),
+        )  # fmt: skip
         if freeze_prior:
             self.prior.requires_grad_(False)  # and so out of generator_parameters(), i.e. out of the optimiser
             self.prior.eval()
