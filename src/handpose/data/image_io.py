@@ -19,7 +19,7 @@ from handpose.data.record import DatasetError
 def load_image(path: str) -> np.ndarray:
     """Read ``path`` as RGB uint8 ``(H, W, 3)``; grey and RGBA images are converted. Raises :class:`DatasetError`."""
     if not os.path.isfile(path):
-        raise DatasetError(f"image file {path!r} does not exist (set data.skip_missing_images=true to skip such samples)")
+        raise DatasetError(f"image file {path!r} does not exist (restore the file, or skip such samples with ++data.reader_options.skip_missing_images=true)")
     image = cv2.imread(path, cv2.IMREAD_UNCHANGED)
     if image is None or image.size == 0:
         raise DatasetError(f"image file {path!r} could not be decoded (corrupt or not an image); re-download it")
