@@ -153,7 +153,7 @@ def test_summary_records_overrides_status_and_failures(tmp_path, cache_dir):
     assert summary["status"] == "completed" and summary["task_name"] == "smoke"
     assert summary["overrides"] == ["+experiment=smoke", "stages=[prior]", "stage.prior.max_batches=2"]
     bad = subprocess.run([sys.executable, "-m", "handpose.train", "+experiment=smoke", "stages=[prior,generator]", "stage.generator.max_batches=2",
-                          "stage.generator.module.lambda_dir=nan", f"hydra.run.dir={tmp_path / 'bad'}"], capture_output=True, text=True, env=env,
+                          "stage.generator.module.lr=1e30", f"hydra.run.dir={tmp_path / 'bad'}"], capture_output=True, text=True, env=env,
                          timeout=300)  # fmt: skip
     assert bad.returncode != 0
     summary = json.loads((tmp_path / "bad" / "summary.json").read_text())

@@ -92,25 +92,27 @@ def reference(tmp_path_factory, cache_dir) -> Path:
 
 
 @pytest.mark.parametrize(
-    "what, ready",
+    "what, ready, same_command",
     [
-        ("stage I's first epoch checkpoint", lambda run: (run / "prior" / "checkpoints" / "last.ckpt").is_file()),
-        ("stage I finished", lambda run: len(_summary(run).get("stages", [])) == 1),
-        ("stage III's first epoch checkpoint", lambda run: (run / "adversarial" / "checkpoints" / "last.ckpt").is_file()),
+        ("stage I's first epoch checkpoint", lambda run: (run / "prior" / "checkpoints" / "last.ckpt").is_file(), False),
+        ("stage I finished", lambda run: len(_summary(run).get("stages", [])) == 1, False),
+        # resumed by launching the same command into the same folder again (what a SLURM requeue does)
+        ("stage III's first epoch checkpoint", lambda run: (run / "adversarial" / "checkpoints" / "last.ckpt").is_file(), True),
     ],
-    ids=["during-stage-I", "between-stages", "during-stage-III"],
+    ids=["during-stage-I", "between-stages", "during-stage-III-requeued"],
 )
-def test_killed_run_resumes_bit_exact(tmp_path, cache_dir, reference, what, ready):
+def test_killed_run_resumes_bit_exact(tmp_path, cache_dir, reference, what, ready, same_command):
     run = tmp_path / "run"
     _kill_when(run, cache_dir, ready, what)
     done_before = [r["stage"] for r in _summary(run)["stages"]]
-    proc = _train([f"resume={run}"], cache_dir, tmp_path)
+    proc = _train([*ARGS, f"hydra.run.dir={run}"] if same_command else [f"resume={run}"], cache_dir, tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     _assert_same_run(run, reference)
     log = (run / "train.log").read_text()
     for stage in done_before:  # finished stages are not trained again
         assert f"stage {stage}: finished before the interruption" in log
-    assert list((run / ".hydra").glob("resume_*/overrides.yaml")), "the resume command is recorded beside the config"
+    if not same_command:
+        assert list((run / ".hydra").glob("resume_*/overrides.yaml")), "the resume command is recorded beside the config"
     assert (run / ".hydra" / "config.yaml").read_text().count("resume: null") == 1, "the run's own config is kept"
 
 

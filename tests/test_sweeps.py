@@ -48,7 +48,9 @@ def test_lambda_grid_runs_every_job_and_a_failing_one_is_recorded(tmp_path, cach
     assert len(jobs) == 2
     good, bad = (json.loads((j / "summary.json").read_text()) for j in jobs)
     assert good["status"] == "completed" and "loss.lambda_len=0.01" in good["overrides"]
-    assert bad["status"] == "failed" and "non-finite" in bad["error"] and "loss.lambda_len=nan" in bad["overrides"]
+    # a NaN loss weight is caught by the config validation before the job builds anything (a diverging job fails the
+    # same way: tests/test_experiments.py)
+    assert bad["status"] == "failed" and "loss.lambda_len=nan" in bad["error"] and "loss.lambda_len=nan" in bad["overrides"]
     out = _report([sweep], tmp_path / "report")
     assert "| 0 | loss.lambda_len=0.01 | completed |" in out and "| 1 | loss.lambda_len=nan | failed |" in out
     assert f"{good['stages'][0]['test_epe']:.2f} / {good['stages'][0]['test_auc']:.3f}" in out

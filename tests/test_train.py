@@ -64,7 +64,7 @@ def test_command_line_smoke(tmp_path, cache_dir):
         capture_output=True, text=True, env=env, timeout=300, cwd=tmp_path,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "mean-pose baseline" in proc.stdout and "adversarial" in proc.stdout
+    assert "mean pose" in proc.stdout and "adversarial" in proc.stdout
     for stage in ("prior", "generator", "adversarial"):
         assert (tmp_path / stage / "checkpoints" / "best.ckpt").is_file()
     assert (tmp_path / ".hydra" / "config.yaml").is_file()

@@ -30,16 +30,11 @@ from handpose.runs import StageStore, command_line_overrides, is_rank_zero, read
 from handpose.utils.io import atomic_write_json, atomic_write_text
 from handpose.errors import USER_ERROR_EXIT, ConfigError, HandposeError
 from handpose.utils.config import check_hand_model, register_resolvers
+from handpose.utils.schema import validate_train_config
 
 log = logging.getLogger("handpose.train")
 register_resolvers()
 
-#: ``stage.<name>.select``: which checkpoint of a stage is tested and handed to the next stage.
-SELECT = ("best", "last")
-
-
-#: ``keep_checkpoints``: what a finished stage keeps on disk.
-KEEP = ("selected", "all")
 
 
 def _instantiate_group(group: DictConfig | None) -> dict[str, Any]:
@@ -75,16 +70,8 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     compared from their files alone (``python -m handpose.report``).
     """
     check_hand_model(cfg)  # before anything is read or built: a MANO run without its file stops here
-    unknown = [s for s in cfg.stages if s not in cfg.stage]
-    if unknown:
-        raise ValueError(f"stages={list(cfg.stages)}: no stage config for {unknown}; configured stages: {list(cfg.stage)}")
-    selects = {s: cfg.stage[s].get("select", "best") for s in cfg.stages}
-    bad_select = {s: v for s, v in selects.items() if v not in SELECT}
-    if bad_select:
-        raise ValueError(f"stage.<name>.select must be one of {SELECT}; got {bad_select}")
+    validate_train_config(cfg)  # types, ranges, choices and unknown keys, each named by its dotted key
     keep = cfg.get("keep_checkpoints", "selected")
-    if keep not in KEEP:
-        raise ValueError(f"keep_checkpoints must be one of {KEEP}; got {keep!r}")
     out_dir = Path(cfg.paths.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     resuming = bool(cfg.get("resume"))
@@ -506,6 +493,12 @@ def resume_config(cfg: DictConfig) -> DictConfig:
     return saved
 
 
+def _interrupted_here(cfg: DictConfig) -> bool:
+    """Whether the run folder already holds an unfinished run launched with the same overrides."""
+    previous = _read_json(Path(cfg.paths.output_dir) / "summary.json")
+    return bool(previous) and previous.get("status") != "completed" and previous.get("overrides") == command_line_overrides()
+
+
 def configure_console(verbose: bool) -> None:
     """Quiet by default: Lightning's info lines (devices, tips) and known-harmless warnings are dropped; other
     warnings go through logging (console and ``train.log``) once. ``verbose=true`` keeps everything."""
@@ -553,6 +546,11 @@ def main(cfg: DictConfig) -> float | None:
                 raise
             print(f"error: {e}", file=sys.stderr)
             sys.exit(USER_ERROR_EXIT)
+    elif _interrupted_here(cfg):
+        # the same command again in the same folder (a SLURM requeue, or hydra.run.dir=<that run>): continue it
+        log.info("%s holds an interrupted run of this command: continuing it", cfg.paths.output_dir)
+        with open_dict(cfg):
+            cfg.resume = str(cfg.paths.output_dir)
     try:
         summary = run(cfg)
     except Exception as e:
@@ -567,7 +565,7 @@ def main(cfg: DictConfig) -> float | None:
             print(f"error: {e}", file=sys.stderr)
             sys.exit(USER_ERROR_EXIT)
         print(f"error: {type(e).__name__}: {e}\n(traceback in {Path(cfg.paths.output_dir) / 'error.txt'}; verbose=true "
-              f"prints it; the run resumes with: python -m handpose.train resume={cfg.paths.output_dir})", file=sys.stderr)  # fmt: skip
+              f"prints it; if the cause was transient: python -m handpose.train resume={cfg.paths.output_dir})", file=sys.stderr)  # fmt: skip
         sys.exit(1)
     last = summary["stages"][-1] if summary["stages"] else {}
     return last.get("best_val_epe")
