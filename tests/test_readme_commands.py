@@ -60,7 +60,8 @@ def smoke_run(user) -> Path:
     runs = sorted((user.home / "outputs" / "smoke" / "runs").iterdir())
     assert len(runs) == 1 and f"run folder: {runs[0]}" in proc.stdout
     assert len(proc.stdout.splitlines()) + len(proc.stderr.splitlines()) < 40, "quiet by default"
-    assert max(len(line) for line in proc.stdout.splitlines()) <= 100, "the summary table fits 100 columns"
+    table = [line for line in proc.stdout.splitlines() if line[:1] in "┏┃┡│└"]
+    assert table and max(len(line) for line in table) <= 100, "the summary table fits 100 columns"
     return runs[0]
 
 
@@ -76,15 +77,14 @@ def test_evaluate(user, smoke_run):
     results = json.loads((smoke_run / "prior" / "eval" / "results.json").read_text())
     summary = json.loads((smoke_run / "summary.json").read_text())
     assert "evaluation report" in proc.stdout
-    epe = results["protocols"]["root_relative"]["epe_mean"] if "protocols" in results else results["root_relative"]["epe_mean"]
-    assert abs(epe - summary["stages"][0]["test_epe"]) < 1e-3
+    assert abs(results["protocols"]["root_relative"]["epe_mean"] - summary["stages"][0]["test_epe"]) < 1e-3
 
 
 @pytest.mark.parametrize("boxes", [True, False], ids=["with-boxes", "whole-pictures"])
 def test_predict(user, smoke_run, cache_dir, boxes):
     pictures = user.home / "my_pictures"
     pictures.mkdir(exist_ok=True)
-    test_images = sorted((Path(cache_dir) / "synthetic").rglob("test*/**/*.png"))[:4] or sorted(Path(cache_dir).rglob("*.png"))[:4]
+    test_images = sorted(p for p in Path(cache_dir).rglob("*") if p.parent.name == "images" and p.parent.parent.name == "test")[:4]
     assert test_images, "the smoke run rendered images into the cache"
     box_file = {}
     for i, src in enumerate(test_images):
@@ -93,13 +93,13 @@ def test_predict(user, smoke_run, cache_dir, boxes):
         box_file[f"{i}.png"] = [[8, 8, image.shape[1] - 8, image.shape[0] - 8]]
     (user.home / "boxes.json").write_text(json.dumps(box_file))
     out = user.home / f"predict_{boxes}"
-    command = PREDICT if boxes else PREDICT.replace(" --data.reader_options '{boxes: boxes.json}'", "")
-    if not boxes:
-        assert "without it the whole picture is the" in README
-    user(PREDICT, RUN=str(smoke_run), **({} if boxes else {" --data.reader_options '{boxes: boxes.json}'": ""}),
-         **{"boxes.json'}'": f"boxes.json'}}' --out_dir {out}"})  # fmt: skip
+    boxes_option = " --data.reader_options '{boxes: boxes.json}'"
+    assert boxes_option in PREDICT and "without it the whole picture is the" in README
+    # the README's command; without boxes, the same command minus its boxes option
+    subs = {"RUN": str(smoke_run), boxes_option: f"{boxes_option if boxes else ''} --out_dir {out}"}
+    user(PREDICT, **subs)
     hands = json.loads((out / "predictions.json").read_text())["hands"]
-    assert len(hands) == len(test_images) and command in README or not boxes
+    assert len(hands) == len(test_images)
     assert all(np.isfinite(np.asarray(h["joints3d_mm_root_relative"])).all() for h in hands)
 
 

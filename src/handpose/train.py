@@ -493,6 +493,17 @@ def resume_config(cfg: DictConfig) -> DictConfig:
     return saved
 
 
+def _user_error(error: BaseException) -> HandposeError | None:
+    """The :class:`HandposeError` behind ``error`` (Hydra's ``instantiate`` and Lightning wrap what they call)."""
+    seen: set[int] = set()
+    while error is not None and id(error) not in seen:
+        if isinstance(error, HandposeError):
+            return error
+        seen.add(id(error))
+        error = error.__cause__ or error.__context__  # type: ignore[assignment]
+    return None
+
+
 def _interrupted_here(cfg: DictConfig) -> bool:
     """Whether the run folder already holds an unfinished run launched with the same overrides."""
     previous = _read_json(Path(cfg.paths.output_dir) / "summary.json")
@@ -561,8 +572,9 @@ def main(cfg: DictConfig) -> float | None:
             return float("nan")
         if sweeper is not None or verbose:
             raise
-        if isinstance(e, HandposeError):
-            print(f"error: {e}", file=sys.stderr)
+        user_error = _user_error(e)
+        if user_error is not None:
+            print(f"error: {user_error}", file=sys.stderr)
             sys.exit(USER_ERROR_EXIT)
         print(f"error: {type(e).__name__}: {e}\n(traceback in {Path(cfg.paths.output_dir) / 'error.txt'}; verbose=true "
               f"prints it; if the cause was transient: python -m handpose.train resume={cfg.paths.output_dir})", file=sys.stderr)  # fmt: skip

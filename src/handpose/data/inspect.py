@@ -84,8 +84,16 @@ def inspect_dataset(data_cfg: Any, out: str | Path, per_split: int = 6, seed: in
     rng = np.random.default_rng(seed)
     counts: dict[str, dict[str, int]] = {}
     tiles, titles = [], []
+    problems: list[str] = []
     for label, name, root, split, options in _sources(data):
-        records = read_records(name, root, split, **options)
+        try:
+            records = read_records(name, root, split, **options)
+        except DatasetError as e:  # reported per split: one unusable split does not hide the others
+            if not Path(root).exists():  # the whole dataset is missing: say so once
+                raise
+            counts[label] = {"hands": 0, "error": str(e)}
+            problems.append(f"{label}: {e}")
+            continue
         counts[label] = {
             "hands": len(records),
             "left": sum(bool(r.is_left) for r in records),
@@ -104,7 +112,8 @@ def inspect_dataset(data_cfg: Any, out: str | Path, per_split: int = 6, seed: in
             tiles.append(np.concatenate([full, crop], axis=1))
             titles.append(f"{label} {Path(record.image_path).name} {'L' if record.is_left else 'R'}")
     if not tiles:
-        raise DatasetError(f"{data['name']} at {data['root']!r}: no samples to draw (all splits are empty)")
+        detail = "; ".join(problems) if problems else "all splits are empty"
+        raise DatasetError(f"{data['name']} at {data['root']!r}: no samples to draw ({detail})")
     width = max(t.shape[1] for t in tiles)
     tiles = [np.pad(t, ((0, 0), (0, width - t.shape[1]), (0, 0))) for t in tiles]
     grid = sample_grid(tiles, titles, ncols=3)
@@ -158,6 +167,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     atomic_write_json(report, result)
     print(f"{name} at {data['root']}")
     for split, c in counts.items():
+        if "error" in c:
+            print(f"  {split:5s}: problem: {c['error']}")
+            continue
         print(f"  {split:5s}: {c['hands']:7d} hands ({c['left']} left), {c['with_3d']} with 3D, "
               f"{c['mean_valid_2d_joints']} valid 2D joints per hand on average")  # fmt: skip
     print(f"wrote {result['png']} and {result['json']}")
