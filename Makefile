@@ -29,10 +29,7 @@ test-fast: $(STAMP)
 	WANDB_MODE=disabled $(PY) -m pytest -q -m "not slow" $(ARGS)
 
 bench: $(STAMP)
-	$(PY) benchmarks/bench_hand_model.py
-	$(PY) benchmarks/bench_render.py --size 128
-	$(PY) benchmarks/bench_gcn.py
-	$(PY) benchmarks/bench_onnx.py
+	$(PY) -m handpose.bench $(ARGS)
 
 clean:
 	rm -rf outputs multirun .pytest_cache

@@ -10,6 +10,10 @@ PyTorch: fp32, ``eval()``, ``torch.no_grad()``, channels-last input (the stage's
 ``torch.set_num_threads(threads)``. ONNX Runtime: CPU execution provider, ``intra_op_num_threads=threads``,
 ``inter_op_num_threads=1``, full graph optimisation. Reported: median ms per batch and per image; the ratio is
 PyTorch time / ONNX Runtime time (> 1: ONNX Runtime is faster).
+
+The session settings and the interleaved timing are the benchmark package's (``handpose.bench.inference``,
+``handpose.bench.core``); ``python -m handpose.bench --only inference`` measures the default configuration's
+generator (and ResNet-50 at 224 px) next to the other figures.
 """
 
 from __future__ import annotations
@@ -19,21 +23,16 @@ import json
 import statistics
 import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 import torch
 
+from handpose.bench.core import interleave_calls
+from handpose.bench.inference import ort_session
 from handpose.export import check_onnx, export_onnx, onnx_exporter_used
 from handpose.stages import GeneratorStage
-
-
-def _timed_ms(step: Callable[[], object]) -> float:
-    t0 = time.perf_counter()
-    step()
-    return (time.perf_counter() - t0) * 1e3
 
 
 def main() -> None:
@@ -60,11 +59,7 @@ def main() -> None:
         export_s = time.perf_counter() - t0
         exporter = onnx_exporter_used(path)
         max_diff = check_onnx(stage, path, size, batch_size=2)
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = args.threads
-        options.inter_op_num_threads = 1
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        session = ort.InferenceSession(path, options, providers=["CPUExecutionProvider"])
+        session = ort_session(path, args.threads)
 
         rows = []
         for batch in args.batches:
@@ -79,37 +74,49 @@ def main() -> None:
             def run_ort() -> object:
                 return session.run(None, feed)
 
-            for _ in range(args.warmup):
-                run_torch()
-                run_ort()
-            times: dict[str, list[float]] = {"torch": [], "onnxruntime": []}
-            for _ in range(args.iters):
-                times["torch"].append(_timed_ms(run_torch))
-                times["onnxruntime"].append(_timed_ms(run_ort))
+            times = interleave_calls({"torch": run_torch, "onnxruntime": run_ort}, args.iters, args.warmup)
             med = {k: statistics.median(v) for k, v in times.items()}
-            rows.append({
-                "batch": batch,
-                "torch_ms": med["torch"], "onnxruntime_ms": med["onnxruntime"],
-                "torch_ms_per_image": med["torch"] / batch, "onnxruntime_ms_per_image": med["onnxruntime"] / batch,
-                "ratio_torch_over_ort": med["torch"] / med["onnxruntime"],
-                "torch_iqr_ms": float(np.subtract(*np.percentile(times["torch"], [75, 25]))),
-                "onnxruntime_iqr_ms": float(np.subtract(*np.percentile(times["onnxruntime"], [75, 25]))),
-            })  # fmt: skip
+            rows.append(
+                {
+                    "batch": batch,
+                    "torch_ms": med["torch"],
+                    "onnxruntime_ms": med["onnxruntime"],
+                    "torch_ms_per_image": med["torch"] / batch,
+                    "onnxruntime_ms_per_image": med["onnxruntime"] / batch,
+                    "ratio_torch_over_ort": med["torch"] / med["onnxruntime"],
+                    "torch_iqr_ms": float(np.subtract(*np.percentile(times["torch"], [75, 25]))),
+                    "onnxruntime_iqr_ms": float(np.subtract(*np.percentile(times["onnxruntime"], [75, 25]))),
+                }
+            )
 
-    print(f"GeneratorStage({args.backbone}, {size}x{size}), {args.threads} threads, exporter {exporter} "
-          f"(export {export_s:.1f} s), max |ort - torch| = {max_diff:.2g}; median of {args.iters} iterations")  # fmt: skip
-    print(f"{'batch':>5} | {'torch ms/batch':>14} | {'ort ms/batch':>12} | {'torch ms/img':>12} | "
-          f"{'ort ms/img':>10} | {'torch/ort':>9}")  # fmt: skip
+    print(
+        f"GeneratorStage({args.backbone}, {size}x{size}), {args.threads} threads, exporter {exporter} "
+        f"(export {export_s:.1f} s), max |ort - torch| = {max_diff:.2g}; median of {args.iters} iterations"
+    )
+    print(
+        f"{'batch':>5} | {'torch ms/batch':>14} | {'ort ms/batch':>12} | {'torch ms/img':>12} | "
+        f"{'ort ms/img':>10} | {'torch/ort':>9}"
+    )
     for r in rows:
-        print(f"{r['batch']:>5} | {r['torch_ms']:>14.2f} | {r['onnxruntime_ms']:>12.2f} | "
-              f"{r['torch_ms_per_image']:>12.2f} | {r['onnxruntime_ms_per_image']:>10.2f} | "
-              f"{r['ratio_torch_over_ort']:>9.2f}")  # fmt: skip
+        print(
+            f"{r['batch']:>5} | {r['torch_ms']:>14.2f} | {r['onnxruntime_ms']:>12.2f} | "
+            f"{r['torch_ms_per_image']:>12.2f} | {r['onnxruntime_ms_per_image']:>10.2f} | "
+            f"{r['ratio_torch_over_ort']:>9.2f}"
+        )
     if args.json is not None:
         result = {
-            "model": f"GeneratorStage({args.backbone})", "image_size": size, "threads": args.threads,
-            "iters": args.iters, "warmup": args.warmup, "exporter": exporter, "export_s": export_s,
-            "max_abs_diff": max_diff, "torch": torch.__version__, "onnxruntime": ort.__version__, "rows": rows,
-        }  # fmt: skip
+            "model": f"GeneratorStage({args.backbone})",
+            "image_size": size,
+            "threads": args.threads,
+            "iters": args.iters,
+            "warmup": args.warmup,
+            "exporter": exporter,
+            "export_s": export_s,
+            "max_abs_diff": max_diff,
+            "torch": torch.__version__,
+            "onnxruntime": ort.__version__,
+            "rows": rows,
+        }
         args.json.write_text(json.dumps(result, indent=2))
         print(f"wrote {args.json}")
 

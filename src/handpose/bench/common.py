@@ -1,0 +1,404 @@
+"""Building what the benchmarks time: the project's composed config, its stage modules and data, a plain PyTorch
+training loop for each stage, and one block of Lightning training steps.
+
+The configs are composed the way the tests compose them (Hydra's compose API on ``conf/train.yaml``), and a stage
+module is ``hydra.utils.instantiate(cfg.stage.<name>.module)`` exactly as :mod:`handpose.train` builds it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import itertools
+import logging
+import time
+import warnings
+from collections.abc import Iterator
+from typing import Any
+
+import lightning as L
+import torch
+from torch import Tensor
+
+from handpose.bench.core import Context
+
+log = logging.getLogger("handpose.bench")
+
+#: The three training stages of the paper, in order.
+STAGES = ("prior", "generator", "adversarial")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Config
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def compose(overrides: list[str], output_dir: str | None = None, cache_dir: str | None = None) -> Any:
+    """``conf/train.yaml`` with ``overrides``; the run folder set to ``output_dir`` (as Hydra does at launch, so
+    :func:`handpose.train.run` can write there) and the render cache to ``cache_dir``."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import open_dict
+
+    from handpose.utils.config import CONFIG_DIR, register_resolvers
+
+    register_resolvers()
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = hydra_compose("train", overrides=list(overrides), return_hydra_config=True)
+    HydraConfig.instance().set_config(cfg)
+    with open_dict(cfg):
+        if output_dir is not None:
+            cfg.paths.output_dir = output_dir
+            cfg.paths.log_dir = f"{output_dir}/.logs"  # never the checkout's outputs/ (reuse_stages' index lives there)
+        if cache_dir is not None:
+            cfg.paths.cache_dir = cache_dir
+        del cfg.hydra
+    return cfg
+
+
+def ctx_config(ctx: Context, *more: str) -> Any:
+    """The context's configuration (``ctx.overrides`` + ``more``), composed once per distinct override list."""
+    overrides = ctx.all_overrides(*more)
+    key = "cfg:" + "\x00".join(overrides)
+    return ctx.cached(key, lambda: compose(overrides, output_dir=str(ctx.work_dir / "cfg"), cache_dir=ctx.cache_dir))
+
+
+def trainer_config(cfg: Any, stage: str) -> dict[str, Any]:
+    """The trainer settings of ``stage`` (``trainer`` with ``stage.<name>.trainer`` merged on), as a plain dict."""
+    from omegaconf import OmegaConf
+
+    from handpose.train import _stage_trainer_cfg
+
+    return OmegaConf.to_container(_stage_trainer_cfg(cfg, stage), resolve=True)  # type: ignore[return-value]
+
+
+def precision_of(cfg: Any, stage: str) -> str:
+    return str(trainer_config(cfg, stage).get("precision", "32-true"))
+
+
+def build_stage(cfg: Any, stage: str, seed: int | None = None, **module_overrides: Any) -> Any:
+    """``hydra.utils.instantiate(cfg.stage.<stage>.module)`` after seeding (same seed → same initial weights)."""
+    import hydra
+
+    L.seed_everything(int(cfg.seed if seed is None else seed), verbose=False)
+    return hydra.utils.instantiate(cfg.stage[stage].module, _convert_="all", **module_overrides)
+
+
+def datamodule(cfg: Any, stage: str | None = "fit", **overrides: Any) -> Any:
+    """The run's data module, its data prepared (rendered on first use) and set up for ``stage``."""
+    import hydra
+
+    dm = hydra.utils.instantiate(cfg.data, _convert_="all", **overrides)
+    with _quiet():
+        dm.prepare_data()
+    dm.setup(stage)
+    return dm
+
+
+def training_batches(ctx: Context, cfg: Any, count: int, key: str = "") -> list[dict[str, Any]]:
+    """``count`` training batches of the run's data module (its loader, augmentation and batch size), kept in memory
+    so every side of a figure sees the same batches."""
+
+    def build() -> list[dict[str, Any]]:
+        dm = datamodule(cfg)
+        loader = dm.train_dataloader()
+        out = list(itertools.islice(cycle(loader), count))
+        return out
+
+    return ctx.cached(f"batches:{key}:{id(cfg)}:{count}", build)
+
+
+def cycle(loader: Any) -> Iterator[Any]:
+    """The loader's batches, epoch after epoch."""
+    while True:
+        yielded = False
+        for batch in loader:
+            yielded = True
+            yield batch
+        if not yielded:
+            raise RuntimeError("the training loader is empty")
+
+
+def to_device(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
+    if device.type == "cpu":
+        return batch
+    return {k: v.to(device, non_blocking=True) if isinstance(v, Tensor) else v for k, v in batch.items()}
+
+
+def batch_size(batch: dict[str, Any]) -> int:
+    return int(batch["image"].shape[0])
+
+
+def sync_for(device: torch.device) -> Any:
+    """A function that waits for the device (None on the CPU, where every op is synchronous)."""
+    return torch.cuda.synchronize if device.type == "cuda" else None
+
+
+@contextlib.contextmanager
+def _quiet() -> Iterator[None]:
+    """No progress bars or prints from the library code inside (the benchmark prints its own lines)."""
+    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        yield
+
+
+quiet = _quiet
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# A plain PyTorch training loop
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def autocast_dtype(precision: str) -> torch.dtype | None:
+    """The autocast dtype of a Lightning precision setting (None: full fp32)."""
+    p = str(precision)
+    if p.startswith("bf16"):
+        return torch.bfloat16
+    if p in ("32", "32-true", "64", "64-true"):
+        return None
+    raise ValueError(f"handpose.bench: precision {precision!r} has no plain-loop equivalent here (bf16-mixed, 32-true)")
+
+
+class PlainLoop:
+    """A stage's training step written as a plain PyTorch loop on the same module: no Trainer, no logging.
+
+    Stages I and II: ``predict_joints`` → ``supervised_losses`` → ``backward`` → Adam step (the optimiser the
+    stage's ``configure_optimizers`` builds; the cosine schedule steps per epoch, so no per-step work is left out).
+    Stage III (manual optimisation, :class:`~handpose.stages.AdversarialStage`) has no automatic step to call: its
+    ``training_step`` fetches ``self.optimizers()`` and steps through ``manual_backward`` and ``clip_gradients``,
+    which need a Trainer. The plain loop therefore repeats what ``critic_update`` and ``generator_update`` do: one
+    forward, ``n_critic`` critic steps on real (complete ground-truth poses) vs fake (the detached refined pose),
+    both given the detached image feature, in fp32; then one generator step on the supervised loss +
+    ``λ_wass·(−D(fake))`` with the critic frozen; gradients clipped to ``gradient_clip`` (L2 norm) before each step,
+    a non-finite loss skipping its step — as the stage does.
+
+    Under ``precision="bf16-mixed"`` the forward pass and losses run in ``torch.autocast(bfloat16)``, as Lightning's
+    precision plugin runs ``training_step``.
+    """
+
+    def __init__(self, module: Any, precision: str, device: torch.device | str = "cpu") -> None:
+        from handpose.stages import AdversarialStage
+
+        self.module = module.to(device)
+        self.device = torch.device(device)
+        self.dtype = autocast_dtype(precision)
+        self.adversarial = isinstance(module, AdversarialStage)
+        gen = module._generator_optimizer()
+        if self.adversarial:
+            hp = module.hparams
+            crit = torch.optim.Adam(module.critic.parameters(), lr=hp.critic_lr, betas=tuple(hp.critic_betas))
+            self.optimizers: tuple[torch.optim.Optimizer, ...] = (gen, crit)
+        else:
+            self.optimizers = (gen,)
+
+    def autocast(self) -> Any:
+        return torch.autocast(
+            device_type=self.device.type, dtype=self.dtype or torch.float32, enabled=self.dtype is not None
+        )
+
+    def step(self, batch: dict[str, Any], batch_idx: int = 0) -> None:
+        batch = to_device(batch, self.device)
+        if self.adversarial:
+            with self.autocast():
+                pred = self.module(self.module._image(batch))
+                self.critic_update(pred, batch)
+                self.generator_update(pred, batch)
+            return
+        from handpose.losses import supervised_losses
+
+        m = self.module
+        with self.autocast():
+            pred3d, pred2d = m.predict_joints(batch)
+            loss = supervised_losses(pred3d, pred2d, batch, **m.loss_weights())["loss"]
+        m._guard_finite(loss, batch_idx)
+        opt = self.optimizers[0]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    # -- stage III, step by step (the stage's own critic_update / generator_update without a Trainer) -------------
+    def _clip_and_step(self, opt: torch.optim.Optimizer, loss: Tensor) -> None:
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        clip = float(self.module.hparams.gradient_clip)
+        if clip > 0:
+            params = [p for g in opt.param_groups for p in g["params"]]
+            torch.nn.utils.clip_grad_norm_(params, clip)
+        opt.step()
+
+    def critic_update(self, pred: Any, batch: dict[str, Any]) -> None:
+        from handpose.losses import wasserstein_critic_loss
+        from handpose.stages.adversarial import real_pose_mask
+
+        m = self.module
+        complete, has3d = real_pose_mask(batch), batch["has3d"].bool()
+        if not complete.any():
+            return
+        features = pred.prior.features.detach()
+        real, real_features = batch["joints3d"].float()[complete], features[complete]
+        fake, fake_features = pred.joints3d.detach()[has3d].float(), features[has3d]
+        with torch.autocast(device_type=self.device.type, enabled=False):
+            for _ in range(int(m.hparams.n_critic)):
+                loss = wasserstein_critic_loss(m.critic(real, real_features), m.critic(fake, fake_features))
+                if torch.isfinite(loss):
+                    self._clip_and_step(self.optimizers[1], loss)
+
+    def generator_update(self, pred: Any, batch: dict[str, Any]) -> None:
+        from handpose.losses import supervised_losses, wasserstein_generator_loss
+
+        m = self.module
+        has3d = batch["has3d"].bool()
+        terms = supervised_losses(pred.joints3d, pred.joints2d, batch, **m.loss_weights())
+        if has3d.any():
+            features = pred.prior.features.detach()[has3d]
+            with torch.autocast(device_type=self.device.type, enabled=False):
+                adv = wasserstein_generator_loss(m.critic(pred.joints3d[has3d].float(), features))
+        else:
+            adv = terms["loss"].new_zeros(())
+        loss = terms["loss"] + m.hparams.lambda_wass * adv
+        if torch.isfinite(loss):
+            m.critic.requires_grad_(False)
+            try:
+                self._clip_and_step(self.optimizers[0], loss)
+            finally:
+                m.critic.requires_grad_(True)
+
+
+def block_loader(batches: list[dict[str, Any]], steps: int) -> torch.utils.data.DataLoader:
+    """``steps`` of the ready-made ``batches`` (cycled) through a ``DataLoader`` that serves them as they are."""
+    items = [batches[i % len(batches)] for i in range(steps)]
+    return torch.utils.data.DataLoader(ListDataset(items), batch_size=None, shuffle=False)
+
+
+def plain_block(loop: PlainLoop, batches: list[dict[str, Any]], steps: int, skip: int = 1) -> list[float]:
+    """``steps`` plain training steps on ``batches`` (cycled, through the same kind of ``DataLoader`` the Lightning
+    side gets): the milliseconds between consecutive step starts, the first ``skip`` dropped (the measured steps
+    are ``skip .. steps - 2``, as in :func:`lightning_block`)."""
+    loop.module.to(loop.device).train()  # (Trainer.fit hands the module back on the CPU)
+    sync = sync_for(loop.device)
+    stamps = []
+    for i, batch in enumerate(block_loader(batches, steps)):
+        if sync:
+            sync()
+        stamps.append(time.perf_counter())
+        loop.step(batch, i)
+    return [(b - a) * 1e3 for a, b in zip(stamps, stamps[1:])][skip:]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Lightning
+# ----------------------------------------------------------------------------------------------------------------
+
+
+class StepTimer(L.Callback):
+    """Callback: the time at the start of every training batch, so the interval between two starts is one whole
+    step as the Trainer runs it (fetching the batch, moving it to the device, ``training_step``, the optimiser, the
+    logging and every other callback). On a GPU the device is synchronised before each reading.
+
+    Every instance is also appended to :attr:`instances`, so a run built from the config
+    (``+callbacks.bench_step_timer._target_=handpose.bench.common.StepTimer``) can be read afterwards.
+    """
+
+    instances: list["StepTimer"] = []
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.stamps: list[float] = []
+        self.batch_sizes: list[int] = []
+        StepTimer.instances.append(self)
+
+    def on_train_batch_start(self, trainer: Any, pl_module: Any, batch: Any, batch_idx: int) -> None:
+        if pl_module.device.type == "cuda":
+            torch.cuda.synchronize()
+        self.stamps.append(time.perf_counter())
+        image = batch.get("image") if isinstance(batch, dict) else None
+        self.batch_sizes.append(int(image.shape[0]) if image is not None else 0)
+
+    def intervals_ms(self, skip: int = 1) -> list[float]:
+        """Milliseconds between consecutive batch starts, the first ``skip`` dropped."""
+        return [(b - a) * 1e3 for a, b in zip(self.stamps, self.stamps[1:])][skip:]
+
+
+class ListDataset(torch.utils.data.Dataset):
+    """Ready-made batches served as they are (``DataLoader(ListDataset(batches), batch_size=None)``)."""
+
+    def __init__(self, items: list[Any]) -> None:
+        self.items = items
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> Any:
+        return self.items[i]
+
+
+#: Trainer keys the benchmark sets itself (a block of steps without loggers, checkpoints or validation).
+_OWN_KEYS = {
+    "_target_",
+    "max_epochs",
+    "max_steps",
+    "logger",
+    "callbacks",
+    "enable_checkpointing",
+    "enable_progress_bar",
+    "enable_model_summary",
+    "limit_train_batches",
+    "limit_val_batches",
+    "num_sanity_val_steps",
+    "default_root_dir",
+    "profiler",
+}
+
+
+def make_trainer(
+    cfg: Any, stage: str, root: str, callbacks: list[Any], steps: int, profiler: Any = None, **extra: Any
+) -> Any:
+    """A Trainer with ``stage``'s settings (device, precision, clipping, logging interval...) for ``steps`` batches of
+    one epoch, without loggers, checkpoints, progress bar or validation."""
+    kwargs = {k: v for k, v in trainer_config(cfg, stage).items() if k not in _OWN_KEYS}
+    kwargs.update(extra)
+    return L.Trainer(
+        **kwargs,
+        max_epochs=1,
+        limit_train_batches=steps,
+        limit_val_batches=0,
+        num_sanity_val_steps=0,
+        logger=False,
+        enable_checkpointing=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        callbacks=callbacks,
+        default_root_dir=root,
+        profiler=profiler,
+    )
+
+
+def lightning_block(
+    cfg: Any, stage: str, module: Any, batches: list[dict[str, Any]], steps: int, root: str, skip: int = 1
+) -> list[float]:
+    """``steps`` training steps of ``module`` through ``Trainer.fit`` on ``batches`` (in memory, cycled): the
+    milliseconds between consecutive batch starts, the first ``skip`` dropped. The Trainer's set-up (before the first
+    batch) and tear-down (after the last batch starts) are outside the measured steps."""
+    timer = StepTimer()
+    StepTimer.instances.remove(timer)
+    trainer = make_trainer(cfg, stage, root, [timer], steps)
+    with _quiet():
+        trainer.fit(module, train_dataloaders=block_loader(batches, steps))
+    return timer.intervals_ms(skip)
+
+
+def images_per_second(batch: int, step_ms: float) -> float:
+    return batch / (step_ms / 1e3) if step_ms and step_ms > 0 else float("nan")
+
+
+def parameter_bytes(module: torch.nn.Module) -> int:
+    return sum(p.numel() * p.element_size() for p in module.parameters())
+
+
+def buffer_bytes(module: torch.nn.Module) -> int:
+    return sum(b.numel() * b.element_size() for b in module.buffers())

@@ -1,0 +1,255 @@
+"""What every benchmark shares: the run context, interleaved timing and the figure record.
+
+A *figure* is one ratio ``a / b`` of two things measured side by side in the same run (the project's way of doing
+something, ``a``, against a reference, ``b``), never an absolute time alone. Timed sides are called in interleaved
+repeats whose order rotates every repeat (A B, B A, A B, ...), so a burst of load from another process hits both
+sides alike; each side's value is the median of its repeats after the warm-up repeats.
+
+A *unit* is the smallest thing ``--only`` selects (``framework.prior``, ``limit``...); it returns one or more
+figures whose ids start with the unit's id.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+#: Version of the JSON layout (``performance.json``); bump when a field changes meaning.
+SCHEMA_VERSION = 1
+
+
+@dataclass
+class Context:
+    """Settings of one ``python -m handpose.bench`` run, handed to every unit.
+
+    Attributes:
+        quick: smoke sizes (a few iterations per benchmark) instead of the benchmark's.
+        overrides: Hydra overrides of ``conf/train.yaml`` for "the default run's configuration" (``--quick`` adds
+            ``+experiment=smoke`` and a small batch); extra ones from the command line come last.
+        cache_dir: the synthetic-render cache (``paths.cache_dir``); None keeps the config's (``.cache``).
+        work_dir: scratch folder for run folders, checkpoints, exported models (deleted by the caller).
+        command: the command prefix that reproduces a unit (``python -m handpose.bench [--quick] [overrides]``).
+        device: ``"cpu"`` or ``"cuda"`` (the GPU mode).
+        steps: overrides the training steps of the precision group (``--steps``).
+    """
+
+    quick: bool = False
+    overrides: list[str] = field(default_factory=list)
+    extra_overrides: list[str] = field(default_factory=list)
+    cache_dir: str | None = None
+    work_dir: Path = Path(".")
+    device: str = "cpu"
+    steps: int | None = None
+    #: Things built once and shared between units (composed configs, data batches), keyed by the unit that needs them.
+    memo: dict[str, Any] = field(default_factory=dict)
+
+    def pick(self, quick: Any, full: Any) -> Any:
+        """``quick`` under ``--quick``, else ``full``."""
+        return quick if self.quick else full
+
+    def command(self, unit_id: str, gpu: bool = False) -> str:
+        """The command line that measures ``unit_id`` again (with this run's mode and extra overrides)."""
+        parts = [
+            "python -m handpose.bench",
+            "--gpu" if gpu else "",
+            f"--only {unit_id}",
+            "--quick" if self.quick else "",
+        ]
+        parts += [_quote(o) for o in self.extra_overrides]
+        return " ".join(p for p in parts if p)
+
+    def all_overrides(self, *more: str) -> list[str]:
+        return [*self.overrides, *self.extra_overrides, *more]
+
+    def cached(self, key: str, build: Callable[[], Any]) -> Any:
+        if key not in self.memo:
+            self.memo[key] = build()
+        return self.memo[key]
+
+
+def _quote(text: str) -> str:
+    return f"'{text}'" if any(c in text for c in " []{},*") else text
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Timing
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def timed_ms(fn: Callable[[], Any], sync: Callable[[], None] | None = None) -> float:
+    """Milliseconds ``fn()`` takes (``sync`` is called before both clock reads, e.g. ``torch.cuda.synchronize``)."""
+    if sync:
+        sync()
+    t0 = time.perf_counter()
+    fn()
+    if sync:
+        sync()
+    return (time.perf_counter() - t0) * 1e3
+
+
+def interleave(
+    sides: dict[str, Callable[[], float | list[float]]], repeats: int, warmup: int = 1
+) -> dict[str, list[float]]:
+    """Call every side once per repeat, the order rotated each repeat; ``warmup`` leading repeats are dropped.
+
+    A side returns its own measurement (a number, or a list of numbers whose median is taken: e.g. the step times of
+    one block of training steps). Returns ``{side: [value per kept repeat]}``.
+    """
+    names = list(sides)
+    kept: dict[str, list[float]] = {n: [] for n in names}
+    for i in range(warmup + repeats):
+        k = i % len(names)
+        for name in names[k:] + names[:k]:
+            value = sides[name]()
+            if isinstance(value, (list, tuple)):
+                value = statistics.median(value) if value else float("nan")
+            if i >= warmup:
+                kept[name].append(float(value))
+    return kept
+
+
+def interleave_calls(
+    fns: dict[str, Callable[[], Any]], repeats: int, warmup: int = 1, sync: Callable[[], None] | None = None
+) -> dict[str, list[float]]:
+    """:func:`interleave` of plain callables, each timed in milliseconds."""
+    return interleave({n: (lambda f=f: timed_ms(f, sync)) for n, f in fns.items()}, repeats, warmup)
+
+
+def median(values: Iterable[float]) -> float:
+    vals = [v for v in values if not math.isnan(v)]
+    return statistics.median(vals) if vals else float("nan")
+
+
+def iqr(values: list[float]) -> float:
+    """Interquartile range (0 with fewer than 2 values)."""
+    if len(values) < 2:
+        return 0.0
+    q = statistics.quantiles(values, n=4, method="inclusive")
+    return q[2] - q[0]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# Figures
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def side(label: str, value: float, unit: str, samples: list[float] | None = None, **extra: Any) -> dict[str, Any]:
+    """One side of a figure: what it is, its value (a median), the unit, the per-repeat values and any extras."""
+    out: dict[str, Any] = {"label": label, "value": _num(value), "unit": unit}
+    if samples is not None:
+        out["samples"] = [_num(s) for s in samples]
+        out["iqr"] = _num(iqr(list(samples)))
+    out.update({k: _num(v) if isinstance(v, float) else v for k, v in extra.items()})
+    return out
+
+
+def timed_side(label: str, samples: list[float], unit: str = "ms", **extra: Any) -> dict[str, Any]:
+    """A side whose value is the median of ``samples``."""
+    return side(label, median(samples), unit, samples, **extra)
+
+
+def figure(
+    ctx: Context,
+    fig_id: str,
+    title: str,
+    a: dict[str, Any],
+    b: dict[str, Any],
+    repeats: int,
+    meaning: str,
+    better: str = "lower",
+    target: tuple[str, float] | None = None,
+    settings: dict[str, Any] | None = None,
+    notes: list[str] | None = None,
+    unit_id: str | None = None,
+    warmup: int | None = None,
+    gpu: bool = False,
+) -> dict[str, Any]:
+    """The record of one figure: ``ratio = a["value"] / b["value"]``.
+
+    Args:
+        meaning: what the ratio says, e.g. ``"Lightning time / plain time per step"``.
+        better: ``"lower"`` or ``"higher"`` (which direction of the ratio is good), or ``"none"``.
+        target: ``("<=", 1.05)`` or ``(">=", 0.9)``: the project's goal for the ratio, if it has one.
+        unit_id: the unit that produced it (the command measures that unit); default: ``fig_id``'s first two parts.
+    """
+    av, bv = a.get("value"), b.get("value")
+    ratio = av / bv if isinstance(av, (int, float)) and isinstance(bv, (int, float)) and bv else None
+    if ratio is not None and not math.isfinite(ratio):
+        ratio = None
+    meets = None
+    if target is not None and ratio is not None:
+        meets = ratio <= target[1] if target[0] == "<=" else ratio >= target[1]
+    return {
+        "id": fig_id,
+        "group": fig_id.split(".")[0],
+        "title": title,
+        "ratio": _num(ratio),
+        "meaning": meaning,
+        "better": better,
+        "target": None if target is None else {"op": target[0], "value": target[1]},
+        "meets_target": meets,
+        "a": a,
+        "b": b,
+        "repeats": int(repeats),
+        "warmup": warmup,
+        "command": ctx.command(unit_id or ".".join(fig_id.split(".")[:2]), gpu=gpu),
+        "settings": settings or {},
+        "notes": list(notes or []),
+        "skipped": None,
+    }
+
+
+def skipped(
+    ctx: Context,
+    fig_id: str,
+    title: str,
+    reason: str,
+    unit_id: str | None = None,
+    gpu: bool = False,
+    notes: list[str] | None = None,
+) -> dict[str, Any]:
+    """A figure that could not be measured in this run, and why (same keys as :func:`figure`, values empty)."""
+    return {
+        "id": fig_id,
+        "group": fig_id.split(".")[0],
+        "title": title,
+        "ratio": None,
+        "meaning": "",
+        "better": "none",
+        "target": None,
+        "meets_target": None,
+        "a": None,
+        "b": None,
+        "repeats": 0,
+        "warmup": None,
+        "command": ctx.command(unit_id or ".".join(fig_id.split(".")[:2]), gpu=gpu),
+        "settings": {},
+        "notes": list(notes or []),
+        "skipped": reason,
+    }
+
+
+def _num(x: Any) -> Any:
+    """A float rounded to 6 significant digits (JSON stays readable); NaN/inf → None; anything else unchanged."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        return x
+    if isinstance(x, int):
+        return x
+    if not math.isfinite(x):
+        return None
+    return float(f"{x:.6g}")
+
+
+@dataclass
+class Unit:
+    """One selectable benchmark: ``run(ctx)`` returns its figures."""
+
+    id: str
+    run: Callable[[Context], list[dict[str, Any]]]
+    about: str
+    gpu: bool = False

@@ -1,0 +1,171 @@
+"""Precision and layout per stage: bf16 autocast vs fp32, channels-last vs contiguous (NCHW) encoder input, and
+``torch.compile`` of the encoder vs eager — each with the validation EPE after the same short training.
+
+Four copies of the stage start from the same seed (the same initial weights) and train in lockstep on the same
+batches of the synthetic training set, one step each per batch in rotating order, with the plain PyTorch loop
+(:class:`~handpose.bench.common.PlainLoop`); every step is timed, the first ``warmup`` steps (which include
+compilation for the compiled copy) are not counted. Then each copy is evaluated on the validation split in its own
+precision (root-relative EPE, mm), so a speed-up that costs accuracy shows next to it:
+
+* ``base``: the default (bf16 autocast, channels-last encoder, eager);
+* ``fp32``: no autocast;
+* ``nchw``: bf16, contiguous encoder input and weights (``channels_last=False``);
+* ``compiled``: the default with the encoder ``nn.Module.compile()``-d (inductor). Evaluated eagerly (the same
+  weights; compiling the eval-mode graph again would take as long as the first compile).
+
+Generator and adversarial copies start from random weights (not from a trained stage I): the comparison is between
+the copies, not with a full run.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from typing import Any
+
+import torch
+
+from handpose.bench import common
+from handpose.bench.core import Context, Unit, figure, skipped, timed_side
+
+VARIANTS = {
+    "base": {"precision": "bf16-mixed", "channels_last": True, "compile": False},
+    "fp32": {"precision": "32-true", "channels_last": True, "compile": False},
+    "nchw": {"precision": "bf16-mixed", "channels_last": False, "compile": False},
+    "compiled": {"precision": "bf16-mixed", "channels_last": True, "compile": True},
+}
+
+#: (figure suffix, title, side a, side b, what the ratio means)
+COMPARISONS = [
+    ("bf16_vs_fp32", "bf16 autocast vs fp32", "base", "fp32", "bf16 step time / fp32 step time"),
+    (
+        "channels_last",
+        "channels-last vs contiguous (NCHW) encoder",
+        "base",
+        "nchw",
+        "channels-last step time / NCHW step time (both bf16)",
+    ),
+    (
+        "compile",
+        "torch.compile(encoder) vs eager",
+        "compiled",
+        "base",
+        "compiled step time / eager step time (both bf16)",
+    ),
+]
+
+
+def _evaluate(module: Any, loop: common.PlainLoop, loader: Any, limit: int | None) -> float:
+    """Root-relative validation EPE (mm) of ``module`` in ``loop``'s precision."""
+    module.eval()
+    metric = module.val_metric
+    metric.reset()
+    with torch.no_grad(), loop.autocast():
+        for batch in itertools.islice(loader, limit):
+            pred3d, pred2d = module.predict_joints(batch)
+            metric.update(pred3d, pred2d, batch)
+    epe = float(metric.compute()[module.headline]["epe_mean"])
+    metric.reset()
+    module.train()
+    return epe
+
+
+def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
+    cfg = common.ctx_config(ctx)
+    steps = max(2, ctx.steps or ctx.pick(4, 200))
+    warmup = min(ctx.pick(1, 5), steps - 1)  # the first step of the compiled copy compiles: never timed
+    names = [n for n in VARIANTS if not (ctx.quick and VARIANTS[n]["compile"])]
+    compile_note: str | None = (
+        "skipped under --quick: compiling the encoder takes about a minute per stage on a "
+        "2-core CPU; the full run measures it"
+        if ctx.quick
+        else None
+    )
+    modules, loops = {}, {}
+    with common.quiet():
+        for name in names:
+            v = VARIANTS[name]
+            modules[name] = common.build_stage(cfg, stage, channels_last=v["channels_last"])
+            if v["compile"]:
+                modules[name].prior.encoder.compile()
+            loops[name] = common.PlainLoop(modules[name], v["precision"])
+    dm = ctx.cached(f"dm:{id(cfg)}", lambda: common.datamodule(cfg))
+    batches = common.cycle(dm.train_dataloader())
+    times: dict[str, list[float]] = {n: [] for n in names}
+    for i in range(steps):
+        batch = next(batches)
+        k = i % len(names)
+        for name in list(names[k:] + names[:k]):
+            if name not in loops:
+                continue
+            t0 = time.perf_counter()
+            try:
+                loops[name].step(batch, i)
+            except Exception as e:  # noqa: BLE001 - a compile failure must not stop the other variants
+                if not VARIANTS[name]["compile"]:
+                    raise
+                compile_note = (
+                    f"torch.compile failed on this machine ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
+                )
+                loops.pop(name), modules.pop(name)
+                continue
+            if i >= warmup:
+                times[name].append((time.perf_counter() - t0) * 1e3)
+    val_limit = ctx.pick(2, None)
+    epe = {}
+    for name, module in modules.items():
+        if VARIANTS[name]["compile"]:
+            module.prior.encoder._compiled_call_impl = None  # eager evaluation of the same weights
+        epe[name] = _evaluate(module, loops[name], dm.val_dataloader(), val_limit)
+    bs = int(cfg.data.batch_size)
+    settings = {
+        "stage": stage,
+        "batch": bs,
+        "image_size": int(cfg.data.image_size),
+        "backbone": str(cfg.model.backbone),
+        "training_steps": steps,
+        "timed_steps": steps - warmup,
+        "seed": int(cfg.seed),
+        "val_batches": "all" if val_limit is None else val_limit,
+    }
+    out = []
+    for suffix, title, a, b, meaning in COMPARISONS:
+        fig_id = f"precision.{stage}.{suffix}"
+        if a not in loops or b not in loops:
+            out.append(skipped(ctx, fig_id, f"stage {stage}: {title}", compile_note or "not measured"))
+            continue
+
+        def side(name: str) -> dict[str, Any]:
+            v = VARIANTS[name]
+            label = f"{v['precision']}, {'channels-last' if v['channels_last'] else 'NCHW'}" + (
+                ", compiled" if v["compile"] else ""
+            )
+            return timed_side(label, times[name], "ms/step", epe_mm=epe[name])
+
+        notes = [
+            f"validation EPE after {steps} steps: {epe[a]:.2f} mm ({a}) vs {epe[b]:.2f} mm ({b}); "
+            f"the median step of {len(times[a])} timed steps"
+        ]
+        out.append(
+            figure(
+                ctx,
+                fig_id,
+                f"stage {stage}: {title}",
+                side(a),
+                side(b),
+                len(times[a]),
+                meaning,
+                "lower",
+                settings=settings,
+                notes=notes,
+                unit_id=f"precision.{stage}",
+                warmup=warmup,
+            )
+        )
+    return out
+
+
+UNITS = [
+    Unit(f"precision.{s}", lambda ctx, s=s: run_stage(ctx, s), f"stage {s}: bf16/fp32, channels-last, compile + EPE")
+    for s in common.STAGES
+]

@@ -1,0 +1,149 @@
+"""``python -m handpose.bench``: a cheap ``--quick`` subset in process, its JSON schema and its Markdown.
+
+Speeds are never asserted (the numbers depend on the machine and its load); what is checked is that every figure is
+a ratio of two sides measured in the run, says how it was measured and how to measure it again, and that the
+Markdown lists it with that command.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from handpose.bench import UNITS, report, select_units
+from handpose.bench.__main__ import main
+
+#: Cheap units that still cover a composed config + Lightning (framework.prior), a piece measured against a
+#: reference library (pieces.hand_model) and an optional dependency's skip path (inference.mediapipe).
+SUBSET = "framework.prior,pieces.hand_model,inference.mediapipe"
+FIGURE_KEYS = {
+    "id",
+    "group",
+    "title",
+    "ratio",
+    "a",
+    "b",
+    "repeats",
+    "command",
+    "meaning",
+    "settings",
+    "notes",
+    "skipped",
+}
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory, cache_dir):
+    out = tmp_path_factory.mktemp("bench")
+    rc = main(["--quick", "--only", SUBSET, "--out", str(out), "--cache-dir", cache_dir])
+    result = json.loads((out / "performance.json").read_text())
+    return rc, result, (out / "performance.md").read_text()
+
+
+def test_quick_subset_runs(quick_run):
+    rc, result, _ = quick_run
+    assert rc == 0, result["errors"]
+    assert result["errors"] == []
+    assert result["quick"] is True
+    assert set(result["units"]) == {"framework.prior", "pieces.hand_model", "inference.mediapipe"}
+    ids = [f["id"] for f in result["figures"]]
+    assert "framework.prior" in ids and "pieces.hand_model.embedded" in ids and "pieces.hand_model.random_mano" in ids
+
+
+def test_every_figure_is_a_ratio_with_its_command(quick_run):
+    _, result, _ = quick_run
+    assert result["figures"]
+    for fig in result["figures"]:
+        assert FIGURE_KEYS <= set(fig), fig["id"]
+        assert fig["command"].startswith("python -m handpose.bench ") and "--only " in fig["command"]
+        assert "--quick" in fig["command"]
+        if fig["skipped"]:
+            assert fig["ratio"] is None and fig["a"] is None and fig["b"] is None
+            continue
+        assert isinstance(fig["ratio"], float) and fig["ratio"] > 0
+        for key in ("a", "b"):
+            assert {"label", "value", "unit"} <= set(fig[key])
+            assert isinstance(fig[key]["value"], float)
+        assert fig["ratio"] == pytest.approx(fig["a"]["value"] / fig["b"]["value"], rel=1e-4)
+        assert isinstance(fig["repeats"], int) and fig["repeats"] >= 1
+        if "samples" in fig["a"]:
+            assert len(fig["a"]["samples"]) == fig["repeats"]
+
+
+def test_the_command_selects_the_unit_that_made_the_figure(quick_run):
+    _, result, _ = quick_run
+    for fig in result["figures"]:
+        name = fig["command"].split("--only ", 1)[1].split()[0]
+        assert [u.id for u in select_units(UNITS, name)] == [name]
+        assert fig["id"] == name or fig["id"].startswith(name + ".")
+
+
+def test_markdown_lists_every_figure_with_its_command(quick_run):
+    _, result, md = quick_run
+    assert md.index("Quick smoke numbers, not the benchmark") < md.index(report.GENERATED)
+    for fig in result["figures"]:
+        assert f"`{fig['id']}`" in md
+        assert f"command: `{fig['command']}`" in md
+    assert "skipped: mediapipe not installed" in md or "inference.mediapipe.ort_vs_mediapipe" in md
+    assert "Not run: no GPU was available" in md
+
+
+def test_report_keeps_the_hand_written_intro(tmp_path, quick_run):
+    _, result, _ = quick_run
+    (tmp_path / "performance.json").write_text(json.dumps(result))
+    page = tmp_path / "performance.md"
+    page.write_text(report.render(result, intro="# Mine\n\nA hand-written introduction."))
+    page.write_text(page.read_text().replace("A hand-written", "An edited hand-written"))
+    assert main(["--report", str(tmp_path / "performance.json")]) == 0
+    text = page.read_text()
+    assert "An edited hand-written introduction." in text
+    assert text.count(report.GENERATED) == 1 and text.count(report.BANNER_START) == 1
+
+
+def test_only_rejects_unknown_names_and_matches_prefixes():
+    assert [u.id for u in select_units(UNITS, "data.wait")] == [
+        "data.wait.prior",
+        "data.wait.generator",
+        "data.wait.adversarial",
+    ]
+    assert [u.id for u in select_units(UNITS, "pieces.gcn.train_vs_pyg")] == ["pieces.gcn"]
+    assert {u.id.split(".")[0] for u in select_units(UNITS, None)} >= {
+        "framework",
+        "precision",
+        "data",
+        "end_to_end",
+        "limit",
+        "pieces",
+        "inference",
+        "memory",
+    }
+    with pytest.raises(ValueError, match="matches no benchmark"):
+        select_units(UNITS, "framework,nonsense")
+    assert main(["--only", "nonsense"]) == 2
+
+
+def test_torchvision_pipeline_reproduces_the_builder_geometry():
+    """The comparison in data.pipeline is fair only if both pipelines place the same crop: with the same draws the
+    joints agree to rounding, for right and (mirrored) left hands."""
+    from handpose.bench.data import TorchvisionPipeline
+    from handpose.data.record import HandRecord
+    from handpose.data.sample import AugmentConfig, SampleBuilder
+
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (128, 128, 3), dtype=np.uint8)
+    K = np.array([[200.0, 0, 62.0], [0, 200.0, 66.0], [0, 0, 1]], dtype=np.float32)
+    joints3d = (rng.normal(0, 30, (21, 3)) + [0, 0, 500]).astype(np.float32)
+    joints2d = (joints3d[:, :2] / joints3d[:, 2:] * 200.0 + [62.0, 66.0]).astype(np.float32)
+    builder = SampleBuilder(64, 1.4, AugmentConfig(color_jitter=(0.3, 0.3, 0.3, 0.03), blur_prob=0.5))
+    tv = TorchvisionPipeline(builder)
+    for is_left in (False, True):
+        record = HandRecord("x.jpg", joints2d, joints3d, np.ones(21, bool), np.ones(21, bool), K, is_left)
+        for seed in range(4):
+            a = builder(record, image, np.random.default_rng(seed))
+            b = tv(record, image, np.random.default_rng(seed))
+            assert b["image"].shape == a["image"].shape == (3, 64, 64)
+            assert torch.allclose(a["joints2d"], b["joints2d"], atol=1e-3)
+            assert torch.allclose(a["joints3d"], b["joints3d"], atol=1e-3)
