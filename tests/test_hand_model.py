@@ -12,42 +12,14 @@ import torch
 
 from handpose.hand import skeleton
 from handpose.hand.hand_model import HandModel
-from handpose.hand.mano_io import HandModelFileError, load_mano_file
+from handpose.hand.mano_io import HandModelFileError, load_mano_file, random_mano_arrays
 
 MANO_PARENTS = [4294967295, 0, 1, 2, 0, 4, 5, 0, 7, 8, 0, 10, 11, 0, 13, 14]
 
 
 def fake_mano_arrays(seed: int = 0, n_verts: int = 778) -> dict:
     """Random arrays in the official MANO layout and units (metres), with a plausible joint layout."""
-    rng = np.random.default_rng(seed)
-    joints = rng.normal(0, 0.04, (16, 3))
-    # vertices scattered around the joints so the regressor (ring averages) reproduces the joints
-    owner = rng.integers(0, 16, n_verts)
-    v = joints[owner] + rng.normal(0, 0.008, (n_verts, 3))
-    reg = np.zeros((16, n_verts))
-    for j in range(16):
-        idx = np.flatnonzero(owner == j)
-        reg[j, idx] = rng.uniform(0.5, 1.5, len(idx))
-        reg[j] /= reg[j].sum()
-    weights = rng.uniform(0, 1, (n_verts, 16)) ** 4
-    weights[np.arange(n_verts), owner] += 2.0
-    weights /= weights.sum(1, keepdims=True)
-    q, _ = np.linalg.qr(rng.normal(size=(45, 45)))
-    return {
-        "v_template": v,
-        "f": rng.integers(0, n_verts, (1538, 3)).astype(np.uint32),
-        "J_regressor": scipy.sparse.csc_matrix(reg),
-        "weights": weights,
-        "kintree_table": np.array([MANO_PARENTS, list(range(16))], dtype=np.int64),
-        "shapedirs": rng.normal(0, 0.002, (n_verts, 3, 10)),
-        "posedirs": rng.normal(0, 0.001, (n_verts, 3, 135)),
-        "hands_components": q.T,
-        "hands_mean": rng.normal(0, 0.2, 45),
-        "hands_coeffs": rng.normal(0, 1, (20, 45)),
-        "J": joints,
-        "bs_style": "lbs",
-        "bs_type": "lrotmin",
-    }
+    return random_mano_arrays(seed, n_verts)
 
 
 def write_chumpy_pickle(arrays: dict, path) -> None:

@@ -198,3 +198,40 @@ def save_npz(data: dict[str, Any], path: str | os.PathLike) -> None:
         path = path.with_name(path.name + ".npz")
     atomic_save(path, lambda fh: np.savez_compressed(fh, **arrays))
 
+
+def random_mano_arrays(seed: int = 0, n_verts: int = 778) -> dict[str, Any]:
+    """Random arrays in the official MANO pickle's layout and units (metres), with a plausible joint layout: a
+    stand-in for the licensed file in tests and benchmarks (the official file cannot ship)."""
+    import scipy.sparse
+
+    from handpose.hand.embedded import MANO_PARENTS
+
+    rng = np.random.default_rng(seed)
+    joints = rng.normal(0, 0.04, (16, 3))
+    owner = rng.integers(0, 16, n_verts)  # vertices scattered around the joints
+    v = joints[owner] + rng.normal(0, 0.008, (n_verts, 3))
+    reg = np.zeros((16, n_verts))
+    for j in range(16):
+        idx = np.flatnonzero(owner == j)
+        reg[j, idx] = rng.uniform(0.5, 1.5, len(idx))
+        reg[j] /= reg[j].sum()
+    weights = rng.uniform(0, 1, (n_verts, 16)) ** 4
+    weights[np.arange(n_verts), owner] += 2.0
+    weights /= weights.sum(1, keepdims=True)
+    q, _ = np.linalg.qr(rng.normal(size=(45, 45)))
+    parents = [4294967295 if p < 0 else p for p in MANO_PARENTS]  # the official file's uint32 "no parent"
+    return {
+        "v_template": v,
+        "f": rng.integers(0, n_verts, (1538, 3)).astype(np.uint32),
+        "J_regressor": scipy.sparse.csc_matrix(reg),
+        "weights": weights,
+        "kintree_table": np.array([parents, list(range(16))], dtype=np.int64),
+        "shapedirs": rng.normal(0, 0.002, (n_verts, 3, 10)),
+        "posedirs": rng.normal(0, 0.001, (n_verts, 3, 135)),
+        "hands_components": q.T,
+        "hands_mean": rng.normal(0, 0.2, 45),
+        "hands_coeffs": rng.normal(0, 1, (20, 45)),
+        "J": joints,
+        "bs_style": "lbs",
+        "bs_type": "lrotmin",
+    }
