@@ -249,18 +249,8 @@ class PlainLoop:
                     self._clip_and_step(self.optimizers[1], loss)
 
     def generator_update(self, pred: Any, batch: dict[str, Any]) -> None:
-        from handpose.losses import supervised_losses, wasserstein_generator_loss
-
         m = self.module
-        has3d = batch["has3d"].bool()
-        terms = supervised_losses(pred.joints3d, pred.joints2d, batch, **m.loss_weights())
-        if has3d.any():
-            features = pred.prior.features.detach()[has3d]
-            with torch.autocast(device_type=self.device.type, enabled=False):
-                adv = wasserstein_generator_loss(m.critic(pred.joints3d[has3d].float(), features))
-        else:
-            adv = terms["loss"].new_zeros(())
-        loss = terms["loss"] + m.hparams.lambda_wass * adv
+        loss, _, _ = m.generator_loss(pred, batch)  # the stage's own loss; only the stepping is plain PyTorch
         if torch.isfinite(loss):
             m.critic.requires_grad_(False)
             try:

@@ -159,8 +159,8 @@ class AdversarialStage(GeneratorStage):
         self.log("train/wasserstein", -loss.detach(), on_step=True, on_epoch=True, prog_bar=True, batch_size=len(real))
         return loss.detach()
 
-    def generator_update(self, pred: Prediction, batch: dict[str, Tensor], gen_opt: Any, batch_idx: int = 0) -> Tensor:
-        """One generator step on supervised loss + λ_wass·(−D(fake)); the critic is read, not trained."""
+    def generator_loss(self, pred: Prediction, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor], Tensor]:
+        """The generator's loss: supervised terms + λ_wass·(−D(fake)) on the 3D-labelled hands; ``(loss, terms, adv)``."""
         has3d = batch["has3d"].bool()
         terms = supervised_losses(pred.joints3d, pred.joints2d, batch, **self.loss_weights())
         if has3d.any():
@@ -169,7 +169,11 @@ class AdversarialStage(GeneratorStage):
                 adv = wasserstein_generator_loss(self.critic(pred.joints3d[has3d].float(), features))
         else:
             adv = terms["loss"].new_zeros(())
-        loss = terms["loss"] + self.hparams.lambda_wass * adv
+        return terms["loss"] + self.hparams.lambda_wass * adv, terms, adv
+
+    def generator_update(self, pred: Prediction, batch: dict[str, Tensor], gen_opt: Any, batch_idx: int = 0) -> Tensor:
+        """One generator step on supervised loss + λ_wass·(−D(fake)); the critic is read, not trained."""
+        loss, terms, adv = self.generator_loss(pred, batch)
         if self._finite(loss, "generator", batch_idx):
             self.critic.requires_grad_(False)  # no wasted critic gradients; its optimiser would not use them anyway
             try:
