@@ -1,8 +1,10 @@
-# One device; bf16 autocast is 2-3x faster than fp32 on a modern CPU and standard on GPUs.
+# One device. Precision: bf16 autocast where this machine computes bf16 natively (CPUs with AMX or AVX-512 BF16,
+# GPUs of compute capability >= 8.0: 1.4-3x faster than fp32), fp32 elsewhere (on an AVX2-only CPU bf16 is emulated
+# and 10-100x slower); handpose.utils.precision. Set trainer.precision=bf16-mixed or 32-true to choose yourself.
 _target_: lightning.pytorch.Trainer
 accelerator: cpu
 devices: 1
-precision: bf16-mixed   # departure: the paper states no precision (fp32 assumed); 32-true for fp32
+precision: ${handpose_precision:${.accelerator}}   # departure where it is bf16: the paper states no precision (fp32 assumed)
 max_epochs: 10
 log_every_n_steps: 10
 num_sanity_val_steps: 0
