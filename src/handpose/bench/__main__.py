@@ -69,6 +69,8 @@ def _parser() -> argparse.ArgumentParser:
 def machine_info() -> dict[str, Any]:
     import torch
 
+    from handpose.utils.precision import auto_precision
+
     cpu, flags = platform.processor() or "?", set()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -94,6 +96,8 @@ def machine_info() -> dict[str, Any]:
         "cpu_features": " ".join(
             sorted(f for f in flags if f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"))
         ),
+        # what trainer.precision resolves to on this machine (handpose.utils.precision)
+        "default_precision": auto_precision("cpu"),
         "versions": {k: v for k, v in versions.items() if v},
     }
     if torch.cuda.is_available():

@@ -151,6 +151,7 @@ def _run_section(result: dict[str, Any], title: str, level: int = 2) -> list[str
     lines.append(
         f"- machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores, {m.get('torch_threads', '?')} torch "
         f"threads{', ' + m['gpu'] if m.get('gpu') else ''}; {m.get('cpu_features', '')}"
+        + (f"; default precision here: {m['default_precision']}" if m.get("default_precision") else "")
     )
     if load:
         lines.append(
