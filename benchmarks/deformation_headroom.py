@@ -1,0 +1,157 @@
+"""How much of the annotation gap can stage II's deformation remove, as a function of how good the prior is?
+
+``python benchmarks/deformation_headroom.py RUN [--angles 0,10,20,40] [--epochs 20] [--out FILE.json]``
+
+RUN is a finished ``python -m handpose.train`` run on the synthetic data (its ``.hydra/config.yaml`` and its stage-I
+checkpoint ``prior/checkpoints/best.ckpt``). The script renders nothing new: it reads the run's synthetic cache with
+both label sets (``labels=annotated``, the keypoints as a dataset annotates them, and ``labels=model``, the hand
+model's own joints), runs the stage-I network once over the un-augmented train and test splits, and then trains the
+run's own deformation module (``model.deformation`` with ``model.deformation_options``, L_pose, Adam) on frozen
+inputs, target = the annotated keypoints, for these inputs:
+
+- ``rotated θ``: the hand model's exact joints turned about the wrist by θ degrees about a random axis (one draw per
+  sample, fixed): a prior whose only error is its global orientation, the largest part of a weak prior's error
+  (its Procrustes-aligned error is far below its root-relative one), and still an exact hand; ``θ = 0`` is an
+  exact prior, where the deformation only has to learn the annotation convention. No image feature.
+- ``prior``: the real stage-I prior with its image feature.
+
+For each input it prints the test EPE against the annotated keypoints before and
+after the deformation, and the EPE an ideal correction of the convention alone would reach (the input's EPE
+against the model joints): the convention's cost is before − ideal, the deformation's gain before − after; a gain
+above the cost means the deformation also removes part of the prior's own error. It answers whether the embedded benchmark's refinement is too weak or its prior too poor to show the
+paper's mechanism (He & Hu, Table 2: the deformation takes STB from 24.15 to 5.12 mm).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+
+from handpose.data.datamodule import HandDataset
+from handpose.losses import pose_loss
+from handpose.models.deformation import build_deformation
+from handpose.utils.config import register_resolvers
+
+
+def _labels(cfg, labels: str, split: str) -> tuple[HandDataset, torch.Tensor]:
+    data_cfg = copy.deepcopy(cfg.data)
+    data_cfg.reader_options.labels = labels
+    dm = instantiate(data_cfg, _convert_="all")
+    ds = HandDataset(dm._main_records(split), dm._builder(False), False)
+    return ds, torch.stack([ds[i]["joints3d"] for i in range(len(ds))])
+
+
+@torch.no_grad()
+def _prior_outputs(module, ds: HandDataset) -> tuple[torch.Tensor, torch.Tensor]:
+    feats, joints = [], []
+    for batch in torch.utils.data.DataLoader(ds, batch_size=100, num_workers=0):
+        out = module.prior(module._image(batch))
+        feats.append(out.features.float())
+        joints.append(out.joints3d.float())
+    return torch.cat(feats), torch.cat(joints)
+
+
+def _random_turns(n: int, degrees: float, seed: int) -> torch.Tensor:
+    """``n`` rotations ``(n, 3, 3)`` by ``degrees`` about uniformly random axes (Rodrigues)."""
+    g = torch.Generator().manual_seed(seed)
+    axis = torch.randn(n, 3, generator=g)
+    axis = axis / axis.norm(dim=-1, keepdim=True)
+    k = torch.zeros(n, 3, 3)
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
+    k = k - k.mT
+    t = torch.tensor(degrees * np.pi / 180.0)
+    return torch.eye(3) + torch.sin(t) * k + (1 - torch.cos(t)) * (k @ k)
+
+
+def _epe(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float(torch.linalg.vector_norm(a - b, dim=-1).mean())
+
+
+def fit(cfg, train: dict, test: dict, epochs: int, lr: float, use_features: bool, seed: int = 0) -> float:
+    """Train the run's deformation on frozen (input, feature) → annotated; the test EPE after."""
+    torch.manual_seed(seed)
+    net = build_deformation(str(cfg.model.deformation), train["f"].shape[1],
+                            **OmegaConf.to_container(cfg.model.deformation_options, resolve=True))  # fmt: skip
+    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    valid = torch.ones(64, 21, dtype=torch.bool)
+
+    def forward(part: dict, idx: torch.Tensor) -> torch.Tensor:
+        x = part["x"][idx]
+        f = part["f"][idx] if use_features else torch.zeros_like(part["f"][idx])
+        out = x + net(x, f)
+        return out - out[:, :1]
+
+    n = len(train["x"])
+    for _ in range(epochs):
+        net.train()
+        perm = torch.randperm(n)
+        for i in range(0, n - 63, 64):
+            idx = perm[i : i + 64]
+            loss = pose_loss(forward(train, idx), train["y"][idx], valid)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    net.eval()
+    with torch.no_grad():
+        return _epe(forward(test, torch.arange(len(test["x"]))), test["y"])
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--angles", default="0,10,20,40", help="orientation errors θ in degrees")
+    parser.add_argument("--epochs", type=int, default=20)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--out", type=Path, default=None)
+    args = parser.parse_args(argv)
+    register_resolvers()
+    cfg = OmegaConf.load(args.run / ".hydra" / "config.yaml")
+    if cfg.data.name != "synthetic":
+        sys.exit(f"deformation_headroom: {args.run} trained on {cfg.data.name!r}; it needs the synthetic data (both label sets)")
+    ckpt = args.run / "prior" / "checkpoints" / "best.ckpt"
+    if not ckpt.is_file():
+        sys.exit(f"deformation_headroom: no stage-I checkpoint at {ckpt} (a finished run with stage prior)")
+    module = instantiate(cfg.stage.prior.module, _convert_="all")
+    module.load_weights_from(str(ckpt))
+    module.eval()
+    parts = {}
+    for split in ("train", "test"):
+        ds, annotated = _labels(cfg, "annotated", split)
+        _, model = _labels(cfg, "model", split)
+        feats, prior = _prior_outputs(module, ds)
+        parts[split] = {"f": feats, "p": prior, "y": annotated, "m": model}
+    rows = []
+    inputs = [f"rotated {float(a):g}" for a in args.angles.split(",") if a.strip()] + ["prior"]
+    for name in inputs:
+        for k, part in enumerate(parts.values()):
+            if name == "prior":
+                part["x"] = part["p"]
+            else:
+                turn = _random_turns(len(part["m"]), float(name.split()[1]), seed=k)
+                part["x"] = part["m"] @ turn.mT
+        te = parts["test"]
+        before, ideal = _epe(te["x"], te["y"]), _epe(te["x"], te["m"])
+        after = fit(cfg, parts["train"], te, args.epochs, args.lr, use_features=name == "prior")
+        rows.append({"input": name, "input_vs_model_joints": ideal, "before": before, "after": after,
+                     "convention_cost": before - ideal, "gain": before - after})  # fmt: skip
+        print(f"{name:>12}: input vs model joints {ideal:6.2f} mm | vs annotated: before {before:6.2f}, "
+              f"after the deformation {after:6.2f} | convention's cost {before - ideal:5.2f}, gain {before - after:5.2f}",
+              flush=True)  # fmt: skip
+    result = {"run": str(args.run), "epochs": args.epochs, "lr": args.lr, "deformation": str(cfg.model.deformation),
+              "label_gap_test_mm": _epe(parts["test"]["y"], parts["test"]["m"]), "rows": rows}  # fmt: skip
+    if args.out:
+        args.out.write_text(json.dumps(result, indent=2))
+    return result
+
+
+if __name__ == "__main__":
+    np.set_printoptions(precision=2)
+    main()
