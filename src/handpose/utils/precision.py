@@ -1,10 +1,12 @@
-"""The training precision this machine runs fastest without losing accuracy: ``trainer.precision: auto``.
+"""The training precision this machine runs fastest without losing accuracy: what ``trainer.precision`` resolves to.
 
 bf16 autocast pays off only where the hardware computes in bf16 natively: on CPUs with AMX or AVX-512 BF16 (Intel
-Sapphire Rapids and later, AMD Zen 4 and later) it trains the default model 1.4-3x faster than fp32, while on a CPU
-with AVX2 only (most laptops, many cloud VMs) oneDNN has no bf16 kernels and autocast falls back to emulation that is
-slower than fp32 by one to two orders of magnitude (a 2048x2048 bf16 matmul measured 0.29 GFLOP/s against 78 in fp32
-on a 2-vCPU AMD EPYC with AVX2). On a GPU, bf16 needs compute capability 8.0 or newer (``torch.cuda.is_bf16_supported``).
+Sapphire Rapids and later, AMD Zen 4 and later) a step of the default model took 0.71x the fp32 time (a 2-core Xeon
+with AMX; EPE after the same 200 steps 47.3 vs 48.1 mm), while on a CPU
+with AVX2 only (most laptops, many cloud VMs) oneDNN has no bf16 kernels and autocast falls back to emulation: on a
+2-vCPU AMD EPYC with AVX2, side by side, the default's ResNet-18 training step (batch 32, 64 px, channels-last) took
+3428 ms in bf16 against 304 ms in fp32, and a 2048×2048 matmul ran at 0.30 against 183 GFLOP/s. On a GPU, bf16
+needs compute capability 8.0 or newer (``torch.cuda.is_bf16_supported``).
 
 ``${handpose_precision:ACCELERATOR}`` (the trainer configs' ``precision``) resolves to ``bf16-mixed`` where bf16 is
 native on that accelerator and to ``32-true`` elsewhere; any Lightning precision given explicitly
