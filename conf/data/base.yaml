@@ -23,7 +23,9 @@ augment:
   noise_std: 0.0
 batch_size: 32
 eval_batch_size: 64
-num_workers: 4
+# Data-loader workers chosen for the machine: 0 (load in the training process) with <= 2 usable cores, else
+# min(4, cores // 2) (handpose.utils.hardware). Set a number to choose.
+num_workers: ${handpose_workers:4}
 # The dataset's standard protocol (headline val/epe, test/epe) and every protocol reported at test time.
 protocol: root_relative
 eval_protocols: [root_relative, root_scale, procrustes, pixel2d]

@@ -19,7 +19,6 @@ reader_options:
   pitch_deg: [-30.0, 30.0]
   roll_deg: [-60.0, 60.0]
 num_samples: {train: 3000, val: 300, test: 300}
-num_workers: 2
 # Crop side = 1.4 × the joints' bounding box (the real datasets keep Boukhayma et al.'s 2.2): at 64 px the hand then
 # fills more of the crop. Stage I on the control labels, same budget, one seed: 40.01 mm at 2.2, 36.51 at 1.6,
 # 35.37 at 1.4 (mean-pose baseline 68.93 mm).

@@ -1,6 +1,6 @@
 # One device. Precision: bf16 autocast where this machine computes bf16 natively (CPUs with AMX or AVX-512 BF16,
 # GPUs of compute capability >= 8.0; 1.4x faster than fp32 on an AMX CPU), fp32 elsewhere (on an AVX2-only CPU bf16
-# is emulated: the default's training step is 11x slower); handpose.utils.precision. trainer.precision=bf16-mixed or
+# is emulated: the default's training step is 11x slower); handpose.utils.hardware. trainer.precision=bf16-mixed or
 # 32-true chooses yourself.
 _target_: lightning.pytorch.Trainer
 accelerator: cpu

@@ -69,7 +69,7 @@ def _parser() -> argparse.ArgumentParser:
 def machine_info() -> dict[str, Any]:
     import torch
 
-    from handpose.utils.precision import auto_precision
+    from handpose.utils.hardware import auto_precision
 
     cpu, flags = platform.processor() or "?", set()
     try:
@@ -96,7 +96,7 @@ def machine_info() -> dict[str, Any]:
         "cpu_features": " ".join(
             sorted(f for f in flags if f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"))
         ),
-        # what trainer.precision resolves to on this machine (handpose.utils.precision)
+        # what trainer.precision resolves to on this machine (handpose.utils.hardware)
         "default_precision": auto_precision("cpu"),
         "versions": {k: v for k, v in versions.items() if v},
     }

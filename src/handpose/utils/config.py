@@ -9,7 +9,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from handpose.errors import ConfigError
-from handpose.utils.precision import auto_precision
+from handpose.utils.hardware import auto_precision, auto_workers
 
 #: The checkout the package runs from (``src/handpose/utils/config.py`` → repository root).
 PROJECT_ROOT = Path(__file__).resolve().parents[3]
@@ -69,7 +69,8 @@ def hydra_subdir(resume: str | None) -> str:
 def register_resolvers() -> None:
     """Register the project's resolvers (idempotent); call before composing configs."""
     resolvers = {"handpose_root": lambda: str(PROJECT_ROOT), "handpose_task": task_name, "handpose_run_dir": run_dir,
-                 "handpose_hydra_subdir": hydra_subdir, "handpose_precision": auto_precision}  # fmt: skip
+                 "handpose_hydra_subdir": hydra_subdir, "handpose_precision": auto_precision,
+                 "handpose_workers": auto_workers}  # fmt: skip
     for name, fn in resolvers.items():
         if not OmegaConf.has_resolver(name):
             OmegaConf.register_new_resolver(name, fn)

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from handpose.bench import common
-from handpose.utils import precision as P
+from handpose.utils import hardware as P
 
 
 @pytest.mark.parametrize("amx,avx512bf16,expected", [(True, False, "bf16-mixed"), (False, True, "bf16-mixed"),
@@ -40,3 +40,20 @@ def test_default_config_resolves_to_this_machines_choice(tmp_path):
     # a stage's merged trainer config (the stage's own trainer overrides on top) resolves the same way
     cfg = common.compose([], output_dir=str(tmp_path))
     assert common.precision_of(cfg, "prior") == expected
+
+
+@pytest.mark.parametrize("cores,expected", [(1, 0), (2, 0), (3, 1), (4, 2), (8, 4), (64, 4)])
+def test_workers_follow_the_usable_cores(monkeypatch, cores, expected):
+    monkeypatch.setattr(P, "usable_cores", lambda: cores)
+    assert P.auto_workers(4) == expected
+    assert P.auto_workers("2") == min(expected, 2)  # the resolver's argument arrives as a string
+
+
+def test_usable_cores_respects_the_affinity(monkeypatch):
+    monkeypatch.setattr(P.os, "sched_getaffinity", lambda pid: {0, 3, 5}, raising=False)
+    assert P.usable_cores() == 3
+
+
+def test_default_data_config_resolves_workers_for_this_machine(tmp_path):
+    assert common.compose([], output_dir=str(tmp_path)).data.num_workers == P.auto_workers(4)
+    assert common.compose(["data.num_workers=3"], output_dir=str(tmp_path)).data.num_workers == 3

@@ -1,4 +1,7 @@
-"""The training precision this machine runs fastest without losing accuracy: what ``trainer.precision`` resolves to.
+"""Settings chosen for the machine: the training precision (``trainer.precision``) and the data-loader workers
+(``data.num_workers``).
+
+**Precision.** The precision this machine runs fastest without losing accuracy.
 
 bf16 autocast pays off only where the hardware computes in bf16 natively: on CPUs with AMX or AVX-512 BF16 (Intel
 Sapphire Rapids and later, AMD Zen 4 and later) a step of the default model took 0.71x the fp32 time (a 2-core Xeon
@@ -11,9 +14,19 @@ needs compute capability 8.0 or newer (``torch.cuda.is_bf16_supported``).
 ``${handpose_precision:ACCELERATOR}`` (the trainer configs' ``precision``) resolves to ``bf16-mixed`` where bf16 is
 native on that accelerator and to ``32-true`` elsewhere; any Lightning precision given explicitly
 (``trainer.precision=bf16-mixed``) is used as it is.
+
+**Data-loader workers.** ``${handpose_workers:MAX}`` (``data.num_workers``) is 0 — load in the training process —
+on a machine where this process may use at most 2 cores, else ``min(MAX, cores // 2)``. Worker processes are worth
+their cost only where cores are left over: on 2 cores they take CPU time from the two compute threads, and the
+default run's stage I trained, side by side with an in-memory plain loop (``python -m handpose.bench --only
+end_to_end.prior data.num_workers=W``, 2-vCPU AMD EPYC, fp32), at 0.919x the plain loop's images/s with 0 workers,
+0.880x with 1 and 0.859x with 2 (92.3, 84.7 and 87.1 img/s). The rule above 2 cores is not measured here; set
+``data.num_workers`` to choose.
 """
 
 from __future__ import annotations
+
+import os
 
 import torch
 
@@ -54,3 +67,17 @@ def auto_precision(accelerator: str = "cpu") -> str:
 def resolve_precision(precision: str, accelerator: str = "cpu") -> str:
     """``precision`` unless it is ``"auto"``, which becomes :func:`auto_precision` of ``accelerator``."""
     return auto_precision(accelerator) if str(precision) == "auto" else str(precision)
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity, e.g. a SLURM or container limit), else ``os.cpu_count``."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def auto_workers(max_workers: int | str = 4) -> int:
+    """Data-loader workers for this machine: 0 with ≤ 2 usable cores, else ``min(max_workers, cores // 2)``."""
+    cores = usable_cores()
+    return 0 if cores <= 2 else min(int(max_workers), cores // 2)
