@@ -15,11 +15,11 @@ inputs, target = the annotated keypoints, for these inputs:
   exact prior, where the deformation only has to learn the annotation convention. No image feature.
 - ``prior``: the real stage-I prior with its image feature.
 
-For each input it prints the test EPE against the annotated keypoints before and
-after the deformation, and the EPE an ideal correction of the convention alone would reach (the input's EPE
-against the model joints): the convention's cost is before − ideal, the deformation's gain before − after; a gain
-above the cost means the deformation also removes part of the prior's own error. It answers whether the embedded benchmark's refinement is too weak or its prior too poor to show the
-paper's mechanism (He & Hu, Table 2: the deformation takes STB from 24.15 to 5.12 mm).
+For each input it prints the test EPE against the annotated keypoints before and after the deformation, and the EPE
+an ideal correction of the convention alone would reach (the input's EPE against the model joints): the convention's
+cost is before − ideal, the deformation's gain before − after; a gain above the cost means the deformation also
+removes part of the prior's own error. It answers whether the embedded benchmark's refinement is too weak or its
+prior too poor to show the paper's mechanism (He & Hu, Table 2: the deformation takes STB from 24.15 to 5.12 mm).
 """
 
 from __future__ import annotations
@@ -115,7 +115,8 @@ def main(argv: list[str] | None = None) -> dict:
     register_resolvers()
     cfg = OmegaConf.load(args.run / ".hydra" / "config.yaml")
     if cfg.data.name != "synthetic":
-        sys.exit(f"deformation_headroom: {args.run} trained on {cfg.data.name!r}; it needs the synthetic data (both label sets)")
+        sys.exit(f"deformation_headroom: {args.run} trained on {cfg.data.name!r}; it needs the synthetic data "
+                 "(both label sets)")
     ckpt = args.run / "prior" / "checkpoints" / "best.ckpt"
     if not ckpt.is_file():
         sys.exit(f"deformation_headroom: no stage-I checkpoint at {ckpt} (a finished run with stage prior)")
@@ -143,8 +144,8 @@ def main(argv: list[str] | None = None) -> dict:
         rows.append({"input": name, "input_vs_model_joints": ideal, "before": before, "after": after,
                      "convention_cost": before - ideal, "gain": before - after})  # fmt: skip
         print(f"{name:>12}: input vs model joints {ideal:6.2f} mm | vs annotated: before {before:6.2f}, "
-              f"after the deformation {after:6.2f} | convention's cost {before - ideal:5.2f}, gain {before - after:5.2f}",
-              flush=True)  # fmt: skip
+              f"after the deformation {after:6.2f} | convention's cost {before - ideal:5.2f}, "
+              f"gain {before - after:5.2f}", flush=True)  # fmt: skip
     result = {"run": str(args.run), "epochs": args.epochs, "lr": args.lr, "deformation": str(cfg.model.deformation),
               "label_gap_test_mm": _epe(parts["test"]["y"], parts["test"]["m"]), "rows": rows}  # fmt: skip
     if args.out:
@@ -153,5 +154,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    np.set_printoptions(precision=2)
     main()

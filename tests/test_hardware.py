@@ -27,10 +27,8 @@ def test_gpu_choice_follows_the_device(monkeypatch, bf16, expected):
     assert P.auto_precision("auto") == expected
 
 
-def test_explicit_precision_is_kept():
-    assert P.resolve_precision("bf16-mixed") == "bf16-mixed"
-    assert P.resolve_precision("32-true", "gpu") == "32-true"
-    assert P.resolve_precision("auto", "mps") == "32-true"
+def test_other_accelerators_get_full_precision():
+    assert P.auto_precision("mps") == "32-true"
 
 
 def test_default_config_resolves_to_this_machines_choice(tmp_path):

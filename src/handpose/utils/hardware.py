@@ -5,11 +5,11 @@
 
 bf16 autocast pays off only where the hardware computes in bf16 natively: on CPUs with AMX or AVX-512 BF16 (Intel
 Sapphire Rapids and later, AMD Zen 4 and later) a step of the default model took 0.71x the fp32 time (a 2-core Xeon
-with AMX; EPE after the same 200 steps 47.3 vs 48.1 mm), while on a CPU
-with AVX2 only (most laptops, many cloud VMs) oneDNN has no bf16 kernels and autocast falls back to emulation: on a
-2-vCPU AMD EPYC with AVX2, side by side, the default's ResNet-18 training step (batch 32, 64 px, channels-last) took
-3428 ms in bf16 against 304 ms in fp32, and a 2048×2048 matmul ran at 0.30 against 183 GFLOP/s. On a GPU, bf16
-needs compute capability 8.0 or newer (``torch.cuda.is_bf16_supported``).
+with AMX; EPE after the same 200 steps 47.3 vs 48.1 mm), while on a CPU with AVX2 only (most laptops, many cloud
+VMs) oneDNN has no bf16 kernels and autocast falls back to emulation: on a 2-vCPU AMD EPYC with AVX2, side by side,
+the default's ResNet-18 training step (batch 32, 64 px, channels-last) took 3428 ms in bf16 against 304 ms in fp32,
+and a 2048×2048 matmul ran at 0.30 against 183 GFLOP/s. On a GPU, bf16 needs compute capability 8.0 or newer
+(``torch.cuda.is_bf16_supported``).
 
 ``${handpose_precision:ACCELERATOR}`` (the trainer configs' ``precision``) resolves to ``bf16-mixed`` where bf16 is
 native on that accelerator and to ``32-true`` elsewhere; any Lightning precision given explicitly
@@ -30,7 +30,7 @@ import os
 
 import torch
 
-#: What ``auto`` resolves to.
+#: What the precision resolves to where bf16 is native, and elsewhere.
 NATIVE, FALLBACK = "bf16-mixed", "32-true"
 
 
@@ -50,7 +50,8 @@ def gpu_has_native_bf16() -> bool:
 
 
 def auto_precision(accelerator: str = "cpu") -> str:
-    """``bf16-mixed`` when ``accelerator`` (Lightning's name: cpu, gpu, cuda, auto) runs bf16 natively, else ``32-true``.
+    """``bf16-mixed`` when ``accelerator`` (Lightning's name: cpu, gpu, cuda, auto) runs bf16 natively, else
+    ``32-true``.
 
     ``auto`` follows Lightning's choice: a CUDA GPU when one is visible, else the CPU.
     """
@@ -62,11 +63,6 @@ def auto_precision(accelerator: str = "cpu") -> str:
     if name == "cpu":
         return NATIVE if cpu_has_native_bf16() else FALLBACK
     return FALLBACK  # mps, tpu, ...: full precision unless the user chooses otherwise
-
-
-def resolve_precision(precision: str, accelerator: str = "cpu") -> str:
-    """``precision`` unless it is ``"auto"``, which becomes :func:`auto_precision` of ``accelerator``."""
-    return auto_precision(accelerator) if str(precision) == "auto" else str(precision)
 
 
 def usable_cores() -> int:

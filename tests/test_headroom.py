@@ -1,0 +1,48 @@
+"""``benchmarks/deformation_headroom.py`` on a smoke run: its inputs are what it says, and its prior pass reproduces
+the run's own stage-I test EPE."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from tests.helpers import compose_train
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("deformation_headroom", REPO / "benchmarks" / "deformation_headroom.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_headroom_rows_on_a_smoke_run(tmp_path, cache_dir):
+    from handpose.train import run
+
+    out = tmp_path / "run"
+    cfg = compose_train(["+experiment=smoke", "stages=[prior]", "trainer.precision=32-true"], output_dir=str(out),
+                        cache_dir=cache_dir)  # fmt: skip
+    run(cfg)
+    (out / ".hydra").mkdir(exist_ok=True)
+    OmegaConf.save(cfg, out / ".hydra" / "config.yaml")
+    result = _script().main([str(out), "--angles", "0,30", "--epochs", "1", "--out", str(tmp_path / "h.json")])
+    assert json.loads((tmp_path / "h.json").read_text())["rows"] == result["rows"]
+    rows = {r["input"]: r for r in result["rows"]}
+    assert list(rows) == ["rotated 0", "rotated 30", "prior"]
+    exact, turned, prior = rows["rotated 0"], rows["rotated 30"], rows["prior"]
+    # θ = 0 is the model joints themselves: no error against them, the label gap against the annotated keypoints
+    assert exact["input_vs_model_joints"] < 1e-4
+    assert math.isclose(exact["before"], result["label_gap_test_mm"], rel_tol=1e-6)
+    # a 30° turn about the wrist moves a joint at distance r by at most 2 r sin(15°) (~ 0.52 r): tens of mm
+    assert 5.0 < turned["input_vs_model_joints"] < 0.52 * 120.0
+    # the prior pass is the run's own stage I on the same un-augmented test split
+    summary = json.loads((out / "summary.json").read_text())
+    assert math.isclose(prior["before"], summary["stages"][0]["test_epe"], rel_tol=1e-3)
+    for r in result["rows"]:
+        assert math.isfinite(r["after"]) and math.isclose(r["gain"], r["before"] - r["after"])
