@@ -1,4 +1,5 @@
-"""``trainer.precision`` follows the hardware: bf16 autocast only where this machine computes bf16 natively."""
+"""Settings chosen for the machine: ``trainer.precision`` is bf16 autocast only where this machine computes bf16
+natively, ``data.num_workers`` follows the usable cores."""
 
 from __future__ import annotations
 
