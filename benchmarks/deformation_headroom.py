@@ -34,9 +34,11 @@ import numpy as np
 import torch
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
+from smplx.lbs import batch_rodrigues
 
 from handpose.data.datamodule import HandDataset
 from handpose.losses import pose_loss
+from handpose.metrics.functional import epe_mean, joint_errors
 from handpose.models.deformation import build_deformation
 from handpose.utils.config import register_resolvers
 
@@ -60,19 +62,15 @@ def _prior_outputs(module, ds: HandDataset) -> tuple[torch.Tensor, torch.Tensor]
 
 
 def _random_turns(n: int, degrees: float, seed: int) -> torch.Tensor:
-    """``n`` rotations ``(n, 3, 3)`` by ``degrees`` about uniformly random axes (Rodrigues)."""
-    g = torch.Generator().manual_seed(seed)
-    axis = torch.randn(n, 3, generator=g)
+    """``n`` rotations ``(n, 3, 3)`` by ``degrees`` about uniformly random axes."""
+    axis = torch.randn(n, 3, generator=torch.Generator().manual_seed(seed))
     axis = axis / axis.norm(dim=-1, keepdim=True)
-    k = torch.zeros(n, 3, 3)
-    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -axis[:, 2], axis[:, 1], -axis[:, 0]
-    k = k - k.mT
-    t = torch.tensor(degrees * np.pi / 180.0)
-    return torch.eye(3) + torch.sin(t) * k + (1 - torch.cos(t)) * (k @ k)
+    return batch_rodrigues(axis * (degrees * np.pi / 180.0))
 
 
 def _epe(a: torch.Tensor, b: torch.Tensor) -> float:
-    return float(torch.linalg.vector_norm(a - b, dim=-1).mean())
+    """The benchmark's EPE (mean over joints of each joint's mean error, every joint counted), mm."""
+    return float(epe_mean(joint_errors(a, b)))
 
 
 def fit(cfg, train: dict, test: dict, epochs: int, lr: float, use_features: bool, seed: int = 0) -> float:
