@@ -87,7 +87,10 @@ def test_markdown_lists_every_figure_with_its_command(quick_run):
     for fig in result["figures"]:
         assert f"`{fig['id']}`" in md
         assert f"command: `{fig['command']}`" in md
-    assert "skipped: mediapipe not installed" in md or "inference.mediapipe.ort_vs_mediapipe" in md
+    mp_figures = [f for f in result["figures"] if f["id"].startswith("inference.mediapipe")]
+    assert mp_figures, "inference.mediapipe made no figure, not even a skipped one"
+    for fig in mp_figures:  # measured, or skipped with the reason (no mediapipe / no model files)
+        assert fig["ratio"] is not None or fig["skipped"].startswith("skipped: ")
     assert "Not run: no GPU was available" in md
 
 
@@ -147,3 +150,66 @@ def test_torchvision_pipeline_reproduces_the_builder_geometry():
             assert b["image"].shape == a["image"].shape == (3, 64, 64)
             assert torch.allclose(a["joints2d"], b["joints2d"], atol=1e-3)
             assert torch.allclose(a["joints3d"], b["joints3d"], atol=1e-3)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The MediaPipe bundle, assembled from the model files of the mediapipe 0.10.21 wheel (no download here: a wheel-
+# shaped zip with stand-in bytes whose hashes the test pins in place of the real ones)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _fake_models(monkeypatch):
+    import hashlib
+
+    from handpose.bench import inference
+
+    models = {member: f"model bytes of {member}".encode() for member, _, _ in inference.MEDIAPIPE_MODELS}
+    pinned = tuple((m, name, hashlib.sha256(models[m]).hexdigest()) for m, name, _ in inference.MEDIAPIPE_MODELS)
+    monkeypatch.setattr(inference, "MEDIAPIPE_MODELS", pinned)
+    return inference, models
+
+
+def test_bundle_from_a_wheel_has_the_task_member_names(tmp_path, monkeypatch):
+    import zipfile
+
+    inference, models = _fake_models(monkeypatch)
+    monkeypatch.delenv(inference.MEDIAPIPE_TASK_ENV, raising=False)
+    wheel = tmp_path / "mediapipe-0.10.21-cp311-cp311-manylinux_2_28_x86_64.whl"
+    with zipfile.ZipFile(wheel, "w") as zf:
+        zf.writestr("mediapipe/__init__.py", "")
+        for member, data in models.items():
+            zf.writestr(member, data)
+    monkeypatch.setattr(inference, "download_model_wheel", lambda dest: wheel)
+    bundle, source = inference.mediapipe_bundle(tmp_path / "cache")
+    assert bundle == tmp_path / "cache" / "mediapipe" / "hand_landmarker.task"
+    assert wheel.name in source
+    with zipfile.ZipFile(bundle) as zf:
+        assert sorted(zf.namelist()) == ["hand_detector.tflite", "hand_landmarks_detector.tflite"]
+        palm, landmarks = (m for m, _, _ in inference.MEDIAPIPE_MODELS)
+        assert zf.read("hand_detector.tflite") == models[palm]
+        assert zf.read("hand_landmarks_detector.tflite") == models[landmarks]
+    # a second run takes the cached bundle and downloads nothing
+    monkeypatch.setattr(inference, "download_model_wheel", lambda dest: pytest.fail("downloaded again"))
+    assert inference.mediapipe_bundle(tmp_path / "cache")[0] == bundle
+
+
+def test_bundle_refuses_a_model_with_another_hash_and_writes_nothing(tmp_path, monkeypatch):
+    inference, models = _fake_models(monkeypatch)
+    palm = next(iter(models))
+    with pytest.raises(inference.BundleUnavailable, match=r"palm_detection_full.tflite in the-wheel has sha256"):
+        inference.assemble_bundle({**models, palm: b"other"}, tmp_path / "hand_landmarker.task", "the-wheel")
+    with pytest.raises(inference.BundleUnavailable, match=r"the-wheel has no .*hand_landmark_full.tflite"):
+        inference.assemble_bundle({palm: models[palm]}, tmp_path / "hand_landmarker.task", "the-wheel")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bundle_from_the_environment_variable(tmp_path, monkeypatch):
+    from handpose.bench import inference
+
+    monkeypatch.setenv(inference.MEDIAPIPE_TASK_ENV, str(tmp_path / "missing.task"))
+    with pytest.raises(inference.BundleUnavailable, match=r"HANDPOSE_MEDIAPIPE_TASK=.*missing.task is not a file"):
+        inference.mediapipe_bundle(tmp_path / "cache")
+    own = tmp_path / "hand_landmarker.task"
+    own.write_bytes(b"zip")
+    monkeypatch.setenv(inference.MEDIAPIPE_TASK_ENV, str(own))
+    assert inference.mediapipe_bundle(tmp_path / "cache") == (own, "$HANDPOSE_MEDIAPIPE_TASK")

@@ -8,15 +8,19 @@ interleaved. PyTorch: fp32, ``eval()``, ``no_grad``, channels-last input (the st
 process's torch threads. ONNX Runtime: CPU execution provider, ``intra_op_num_threads`` = the torch threads,
 ``inter_op_num_threads=1``, all graph optimisations.
 
-MediaPipe (optional): the Tasks API ``HandLandmarker`` in IMAGE mode, one hand, on the whole rendered image (it
-finds the hand itself; ours gets the crop around the known joints). Its model bundle is assembled at run time
-from the palm-detection and hand-landmark ``.tflite`` files shipped inside the mediapipe wheel, in a temporary
-folder (never committed); the legacy ``mediapipe.solutions.hands`` is used if the bundle does not load.
+MediaPipe (optional, ``pip install -e ".[bench]"``: ``mediapipe==0.10.30``): the Tasks API ``HandLandmarker`` in
+IMAGE mode, one hand, on the whole rendered image (it finds the hand itself; ours gets the crop around the known
+joints). Wheels from 0.10.30 on ship no model files, and nothing may be downloaded from Google's model storage here,
+so the ``.task`` bundle is assembled at benchmark time (:func:`mediapipe_bundle`) from the full palm-detection and
+hand-landmark ``.tflite`` files of the ``mediapipe==0.10.21`` wheel — fetched with ``pip download``, never
+installed, sha256-checked — and kept in the render cache folder (never committed). Without mediapipe, or without
+the model files, the figures are skipped with the reason.
 """
 
 from __future__ import annotations
 
 import itertools
+import os
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -28,8 +32,8 @@ from handpose.bench import common
 from handpose.bench.core import Context, Unit, figure, interleave_calls, skipped, timed_side
 
 MEDIAPIPE_MISSING = (
-    "skipped: mediapipe not installed (pip install mediapipe to compare; the hand-landmarker "
-    "bundle is assembled at benchmark time from the model files inside its wheel)"
+    "skipped: mediapipe not installed (pip install -e \".[bench]\" to compare; the hand-landmarker "
+    "bundle is assembled at benchmark time from the model files of the mediapipe 0.10.21 wheel)"
 )
 
 
@@ -133,56 +137,139 @@ def torch_vs_ort(ctx: Context, key: str, overrides: tuple[str, ...], batches: tu
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def _wheel_models(root: Path) -> tuple[Path, Path]:
-    """The palm-detection and hand-landmark ``.tflite`` files inside the installed mediapipe package."""
+#: The model files the hand-landmarker bundle is built from: ``(member in the mediapipe 0.10.21 wheel, name inside
+#: the ``.task`` bundle, sha256)``. Wheels from 0.10.30 on ship no model files; 0.10.21 is the last that does.
+MEDIAPIPE_MODELS = (
+    (
+        "mediapipe/modules/palm_detection/palm_detection_full.tflite",
+        "hand_detector.tflite",
+        "1b14e9422c6ad006cde6581a46c8b90dd573c07ab7f3934b5589e7cea3f89a54",
+    ),
+    (
+        "mediapipe/modules/hand_landmark/hand_landmark_full.tflite",
+        "hand_landmarks_detector.tflite",
+        "11c272b891e1a99ab034208e23937a8008388cf11ed2a9d776ed3d01d0ba00e3",
+    ),
+)
+MEDIAPIPE_MODEL_WHEEL = "mediapipe==0.10.21"
+#: A hand-landmarker ``.task`` file of your own (e.g. Google's published ``hand_landmarker.task``) to use instead.
+MEDIAPIPE_TASK_ENV = "HANDPOSE_MEDIAPIPE_TASK"
 
-    def find(patterns: list[str]) -> Path:
-        for pattern in patterns:
-            hits = sorted(root.rglob(pattern))
-            if hits:
-                return hits[0]
-        raise FileNotFoundError(f"no {patterns[0]} under {root}")
 
-    return find(["palm_detection_full.tflite", "palm_detection*.tflite"]), find(
-        ["hand_landmark_full.tflite", "hand_landmark*.tflite"]
-    )
+class BundleUnavailable(RuntimeError):
+    """The hand-landmarker model files could not be found or fetched (the figure is skipped with this message)."""
 
 
-def mediapipe_detector(work_dir: Path) -> tuple[Any, str]:
-    """``(detect(rgb uint8) -> number of hands found, description)``; raises ImportError without mediapipe."""
+def assemble_bundle(models: dict[str, bytes], bundle: Path, source: str) -> Path:
+    """Write the ``.task`` bundle (a zip of the two models under the names the Tasks API expects) to ``bundle``.
+
+    ``models`` maps each wheel member of :data:`MEDIAPIPE_MODELS` to its bytes; every file's sha256 is checked
+    first, so a different or damaged model is refused (naming ``source``) before anything is written.
+    """
+    import hashlib
+
+    for member, _, sha in MEDIAPIPE_MODELS:
+        if member not in models:
+            raise BundleUnavailable(f"{source} has no {member}")
+        digest = hashlib.sha256(models[member]).hexdigest()
+        if digest != sha:
+            raise BundleUnavailable(f"{member} in {source} has sha256 {digest[:12]}…, expected {sha[:12]}…")
+    bundle.parent.mkdir(parents=True, exist_ok=True)
+    partial = bundle.with_suffix(".part")
+    with zipfile.ZipFile(partial, "w", zipfile.ZIP_STORED) as zf:
+        for member, name, _ in MEDIAPIPE_MODELS:
+            zf.writestr(name, models[member])
+    partial.replace(bundle)
+    return bundle
+
+
+def models_from_wheel(wheel: Path) -> dict[str, bytes]:
+    with zipfile.ZipFile(wheel) as zf:
+        names = set(zf.namelist())
+        return {member: zf.read(member) for member, _, _ in MEDIAPIPE_MODELS if member in names}
+
+
+def models_from_package(root: Path) -> dict[str, bytes]:
+    """The model files inside an installed mediapipe package (≤ 0.10.21 ship them), keyed like the wheel."""
+    found = {}
+    for member, _, _ in MEDIAPIPE_MODELS:
+        path = root.parent / member
+        if path.is_file():
+            found[member] = path.read_bytes()
+    return found
+
+
+def download_model_wheel(dest: Path) -> Path:
+    """``pip download`` the last mediapipe wheel that ships the models (no dependencies, ~36 MB) into ``dest``."""
+    import subprocess
+    import sys
+
+    dest.mkdir(parents=True, exist_ok=True)
+    cmd = [
+        sys.executable, "-m", "pip", "download", "--quiet", "--no-deps", "--only-binary=:all:",
+        "--python-version", "3.11", "--platform", "manylinux_2_28_x86_64", MEDIAPIPE_MODEL_WHEEL, "-d", str(dest),
+    ]  # fmt: skip
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
+    except (OSError, subprocess.TimeoutExpired) as err:
+        raise BundleUnavailable(f"`pip download {MEDIAPIPE_MODEL_WHEEL}` did not run ({err})") from err
+    wheels = sorted(dest.glob("mediapipe-0.10.21-*.whl"))
+    if proc.returncode != 0 or not wheels:
+        last = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
+        raise BundleUnavailable(f"`pip download {MEDIAPIPE_MODEL_WHEEL}` failed: {last[0]}")
+    return wheels[0]
+
+
+def mediapipe_bundle(cache_dir: Path, package_root: Path | None = None) -> tuple[Path, str]:
+    """The hand-landmarker ``.task`` bundle and where it came from, in this order of preference:
+
+    1. the file named by ``$HANDPOSE_MEDIAPIPE_TASK``;
+    2. ``<cache_dir>/mediapipe/hand_landmarker.task``, built by an earlier run;
+    3. the model files inside the installed package (mediapipe ≤ 0.10.21);
+    4. the model files of the ``mediapipe==0.10.21`` wheel, fetched with ``pip download`` (no install).
+
+    3 and 4 are checked against :data:`MEDIAPIPE_MODELS`' sha256 and written to 2; nothing is committed.
+    Raises :class:`BundleUnavailable` with the reason when none of them works.
+    """
+    import tempfile
+
+    own = os.environ.get(MEDIAPIPE_TASK_ENV)
+    if own:
+        if not Path(own).is_file():
+            raise BundleUnavailable(f"${MEDIAPIPE_TASK_ENV}={own} is not a file: point it at a hand_landmarker.task")
+        return Path(own), f"${MEDIAPIPE_TASK_ENV}"
+    bundle = Path(cache_dir) / "mediapipe" / "hand_landmarker.task"
+    if bundle.is_file():
+        return bundle, f"cached bundle of the {MEDIAPIPE_MODEL_WHEEL} models"
+    if package_root is not None:
+        models = models_from_package(package_root)
+        if len(models) == len(MEDIAPIPE_MODELS):
+            return assemble_bundle(models, bundle, str(package_root)), "models of the installed mediapipe"
+    with tempfile.TemporaryDirectory(prefix="mediapipe-wheel-") as tmp:
+        wheel = download_model_wheel(Path(tmp))
+        return assemble_bundle(models_from_wheel(wheel), bundle, wheel.name), f"models of {wheel.name}"
+
+
+def mediapipe_detector(cache_dir: Path) -> tuple[Any, str, Any]:
+    """``(detect(rgb uint8) -> number of hands found, description, close())``: the Tasks API ``HandLandmarker`` in
+    IMAGE mode. Raises ImportError without mediapipe, :class:`BundleUnavailable` without its model files.
+    """
     import mediapipe as mp
 
-    root = Path(mp.__file__).parent
-    try:
-        detector_file, landmark_file = _wheel_models(root)
-        bundle = work_dir / "hand_landmarker.task"  # a .task bundle is a zip of the two models under these names
-        with zipfile.ZipFile(bundle, "w") as zf:
-            zf.write(detector_file, "hand_detector.tflite")
-            zf.write(landmark_file, "hand_landmarks_detector.tflite")
-        vision = mp.tasks.vision
-        options = vision.HandLandmarkerOptions(
-            base_options=mp.tasks.BaseOptions(model_asset_path=str(bundle)),
-            running_mode=vision.RunningMode.IMAGE,
-            num_hands=1,
-        )
-        landmarker = vision.HandLandmarker.create_from_options(options)
+    bundle, source = mediapipe_bundle(cache_dir, Path(mp.__file__).parent)
+    vision = mp.tasks.vision
+    options = vision.HandLandmarkerOptions(
+        base_options=mp.tasks.BaseOptions(model_asset_path=str(bundle)),
+        running_mode=vision.RunningMode.IMAGE,
+        num_hands=1,
+    )
+    landmarker = vision.HandLandmarker.create_from_options(options)
 
-        def detect(rgb: np.ndarray) -> int:
-            result = landmarker.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=np.ascontiguousarray(rgb)))
-            return len(result.hand_landmarks)
+    def detect(rgb: np.ndarray) -> int:
+        result = landmarker.detect(mp.Image(image_format=mp.ImageFormat.SRGB, data=np.ascontiguousarray(rgb)))
+        return len(result.hand_landmarks)
 
-        return detect, f"Tasks HandLandmarker ({detector_file.name} + {landmark_file.name} from the wheel)"
-    except Exception as tasks_error:  # noqa: BLE001 - fall back to the legacy solution API
-        try:
-            hands = mp.solutions.hands.Hands(static_image_mode=True, max_num_hands=1)
-        except Exception:  # noqa: BLE001
-            raise RuntimeError(f"mediapipe hand landmarker could not be built ({tasks_error})") from tasks_error
-
-        def detect(rgb: np.ndarray) -> int:
-            result = hands.process(np.ascontiguousarray(rgb))
-            return len(result.multi_hand_landmarks or [])
-
-        return detect, f"mediapipe.solutions.hands (the Tasks bundle failed: {type(tasks_error).__name__})"
+    return detect, f"Tasks HandLandmarker {mp.__version__}, full models ({source})", landmarker.close
 
 
 def run_mediapipe(ctx: Context) -> list[dict[str, Any]]:
@@ -190,6 +277,7 @@ def run_mediapipe(ctx: Context) -> list[dict[str, Any]]:
         "inference.mediapipe.vs_generator",
         "generator (default model) vs MediaPipe hand landmarker, batch 1",
     )
+    os.environ.setdefault("GLOG_minloglevel", "2")  # MediaPipe's C++ log lines (read at its first import) say nothing useful
     try:
         import mediapipe  # noqa: F401
     except ImportError:
@@ -198,11 +286,18 @@ def run_mediapipe(ctx: Context) -> list[dict[str, Any]]:
     stage, session, size, cfg = g["stage"], g["session"], g["size"], g["cfg"]
     count = ctx.pick(4, 32)
     images, crops = test_images(ctx, cfg, size, count)
-    detect, what = mediapipe_detector(ctx.work_dir)
-    found = sum(detect(im) > 0 for im in images)
+    try:
+        detect, what, close = mediapipe_detector(Path(cfg.paths.cache_dir))
+    except BundleUnavailable as err:
+        note = f"skipped: the hand-landmarker model files are unavailable ({err}); set ${MEDIAPIPE_TASK_ENV} to a .task"
+        return [skipped(ctx, fig_id, title, note, unit_id="inference.mediapipe")]
+    # MediaPipe runs its landmark model only where its palm detector finds a hand; time it on those images (the
+    # cost of a frame with a hand), or on all of them when it finds none.
+    hands = [im for im in images if detect(im) > 0]
+    mp_images = hands or images
     it_torch, it_mp, it_ort = (
         itertools.cycle(range(count)),
-        itertools.cycle(range(count)),
+        itertools.cycle(range(len(mp_images))),
         itertools.cycle(range(count)),
     )
 
@@ -216,21 +311,26 @@ def run_mediapipe(ctx: Context) -> list[dict[str, Any]]:
         session.run(None, {"image": crops[i : i + 1].numpy()})
 
     repeats, warmup = ctx.pick(4, 32), ctx.pick(1, 4)
-    times = interleave_calls(
-        {"torch": run_torch, "ort": run_ort, "mediapipe": lambda: detect(images[next(it_mp)])}, repeats, warmup
-    )
+    try:
+        times = interleave_calls(
+            {"torch": run_torch, "ort": run_ort, "mediapipe": lambda: detect(mp_images[next(it_mp)])}, repeats, warmup
+        )
+    finally:
+        close()  # closing at interpreter exit instead raises inside MediaPipe's own __del__
     settings = {
         "backbone": str(cfg.model.backbone),
         "image_size": size,
         "render_size": list(images[0].shape[:2]),
         "images": count,
+        "mediapipe_images": len(mp_images),
         "mediapipe": what,
     }
     notes = [
-        f"MediaPipe found a hand in {found} of {count} images; it runs on the whole image (detection + "
-        "landmarks), ours on the crop around the known joints (no detector)"
+        f"MediaPipe found a hand in {len(hands)} of {count} images and is timed on "
+        + ("those (palm detection + landmarks)" if hands else "all of them (palm detection only: it found none)")
+        + "; it runs on the whole image, ours on the crop around the known joints (no detector)"
     ]
-    mp_side = timed_side(f"MediaPipe {what.split(' (')[0]}", times["mediapipe"], "ms/image")
+    mp_side = timed_side(f"MediaPipe {what.split(',')[0]}", times["mediapipe"], "ms/image")
     return [
         figure(
             ctx,

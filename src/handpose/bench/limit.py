@@ -3,7 +3,8 @@
 FLOPs are counted once with ``torch.utils.flop_counter.FlopCounterMode`` (matmuls and convolutions, forward and
 backward; the cheap element-wise ops are not counted, so the achieved figure is if anything an underestimate).
 The peaks are large square ``torch.matmul`` in bf16 and fp32 (``2·n³`` FLOPs each), timed interleaved with the
-encoder steps in the same run.
+encoder steps in the same run. Where bf16 is emulated (a CPU without AMX or AVX-512 BF16: a 2048² bf16 matmul takes
+about a minute there), the bf16 matmul is 512² instead, and its figures say so.
 """
 
 from __future__ import annotations
@@ -45,14 +46,18 @@ def run_limit(ctx: Context) -> list[dict[str, Any]]:
     torch.manual_seed(0)
     encoder = ResNetEncoder(backbone).to(device).to(memory_format=torch.channels_last).train()
     image = torch.randn(bs, 3, size, size, device=device).contiguous(memory_format=torch.channels_last)
+    from handpose.utils.hardware import cpu_has_native_bf16
+
     n = ctx.pick(1024, 2048)
+    emulated = device.type == "cpu" and not cpu_has_native_bf16()
+    sizes = {torch.bfloat16: min(n, 512) if emulated else n, torch.float32: n}
     mats = {
-        dt: (torch.randn(n, n, device=device, dtype=dt), torch.randn(n, n, device=device, dtype=dt))
-        for dt in (torch.bfloat16, torch.float32)
+        dt: (torch.randn(m, m, device=device, dtype=dt), torch.randn(m, m, device=device, dtype=dt))
+        for dt, m in sizes.items()
     }
     steps = {"bf16": encoder_step(encoder, image, torch.bfloat16), "fp32": encoder_step(encoder, image, None)}
     flops = {k: count_flops(f) for k, f in steps.items()}
-    mm_flops = 2.0 * n**3
+    mm_flops = {dt: 2.0 * m**3 for dt, m in sizes.items()}
     fns = {
         "encoder_bf16": steps["bf16"],
         "encoder_fp32": steps["fp32"],
@@ -68,8 +73,8 @@ def run_limit(ctx: Context) -> list[dict[str, Any]]:
     rate = {
         "encoder_bf16": gflops("encoder_bf16", flops["bf16"]),
         "encoder_fp32": gflops("encoder_fp32", flops["fp32"]),
-        "matmul_bf16": gflops("matmul_bf16", mm_flops),
-        "matmul_fp32": gflops("matmul_fp32", mm_flops),
+        "matmul_bf16": gflops("matmul_bf16", mm_flops[torch.bfloat16]),
+        "matmul_fp32": gflops("matmul_fp32", mm_flops[torch.float32]),
     }
 
     def s(name: str, label: str, total: float) -> dict[str, Any]:
@@ -77,34 +82,43 @@ def run_limit(ctx: Context) -> list[dict[str, Any]]:
 
     enc_bf16 = s("encoder_bf16", f"{backbone} fwd+bwd, bf16 autocast", flops["bf16"])
     enc_fp32 = s("encoder_fp32", f"{backbone} fwd+bwd, fp32", flops["fp32"])
-    peak_bf16 = s("matmul_bf16", f"torch.matmul {n}×{n} bf16", mm_flops)
-    peak_fp32 = s("matmul_fp32", f"torch.matmul {n}×{n} fp32", mm_flops)
+    nb = sizes[torch.bfloat16]
+    peak_bf16 = s("matmul_bf16", f"torch.matmul {nb}×{nb} bf16", mm_flops[torch.bfloat16])
+    peak_fp32 = s("matmul_fp32", f"torch.matmul {n}×{n} fp32", mm_flops[torch.float32])
     settings = {
         "backbone": backbone,
         "batch": bs,
         "image_size": size,
         "matmul_n": n,
+        "matmul_n_bf16": nb,
+        "bf16_native": not emulated,
         "device": device.type,
         "threads": torch.get_num_threads(),
     }
     common_args = dict(repeats=repeats, better="higher", settings=settings, unit_id="limit", warmup=warmup)
+    bf16_notes = (
+        [f"bf16 is emulated on this CPU (no AMX or AVX-512 BF16): its matmul peak is measured at {nb}² instead of {n}²"]
+        if emulated
+        else []
+    )
     return [
         figure(
             ctx,
             "limit.encoder_bf16_of_bf16_peak",
-            "encoder GFLOP/s (bf16, the default) / bf16 matmul peak",
+            "encoder GFLOP/s (bf16) / bf16 matmul peak",
             enc_bf16,
             peak_bf16,
             meaning="fraction of the bf16 matmul peak the encoder reaches",
+            notes=bf16_notes,
             **common_args,
         ),
         figure(
             ctx,
             "limit.encoder_bf16_of_fp32_peak",
-            "encoder GFLOP/s (bf16, the default) / fp32 matmul peak",
+            "encoder GFLOP/s (bf16) / fp32 matmul peak",
             enc_bf16,
             peak_fp32,
-            meaning="the default encoder step against the fp32 matmul peak",
+            meaning="the bf16 encoder step against the fp32 matmul peak",
             **common_args,
         ),
         figure(
@@ -123,6 +137,7 @@ def run_limit(ctx: Context) -> list[dict[str, Any]]:
             peak_bf16,
             peak_fp32,
             meaning="what bf16 can give on this machine at most",
+            notes=bf16_notes,
             **common_args,
         ),
     ]

@@ -5,13 +5,19 @@ Four copies of the stage start from the same seed (the same initial weights) and
 batches of the synthetic training set, one step each per batch in rotating order, with the plain PyTorch loop
 (:class:`~handpose.bench.common.PlainLoop`); every step is timed, the first ``warmup`` steps (which include
 compilation for the compiled copy) are not counted. Then each copy is evaluated on the validation split in its own
-precision (root-relative EPE, mm), so a speed-up that costs accuracy shows next to it:
+precision (root-relative EPE, mm), so a speed-up that costs accuracy shows next to it. The copies vary one setting
+each around the default that ``trainer.precision`` resolves to on this machine
+(:func:`handpose.utils.hardware.auto_precision`):
 
-* ``base``: the default (bf16 autocast, channels-last encoder, eager);
-* ``fp32``: no autocast;
-* ``nchw``: bf16, contiguous encoder input and weights (``channels_last=False``);
+* ``base``: the default (``bf16-mixed`` where bf16 is native, else ``32-true``; channels-last encoder, eager);
+* ``other``: the other precision;
+* ``nchw``: the default precision, contiguous encoder input and weights (``channels_last=False``);
 * ``compiled``: the default with the encoder ``nn.Module.compile()``-d (inductor). Evaluated eagerly (the same
   weights; compiling the eval-mode graph again would take as long as the first compile).
+
+Where bf16 is emulated (a CPU without AMX or AVX-512 BF16, where a bf16 step takes about ten times an fp32 one), the
+bf16 copy is timed over its first :data:`EMULATED_STEPS` steps only and not evaluated: its figure keeps the step-time
+ratio and says why it has no EPE.
 
 Generator and adversarial copies start from random weights (not from a trained stage I): the comparison is between
 the copies, not with a full run.
@@ -28,31 +34,42 @@ import torch
 from handpose.bench import common
 from handpose.bench.core import Context, Unit, figure, skipped, timed_side
 
-VARIANTS = {
-    "base": {"precision": "bf16-mixed", "channels_last": True, "compile": False},
-    "fp32": {"precision": "32-true", "channels_last": True, "compile": False},
-    "nchw": {"precision": "bf16-mixed", "channels_last": False, "compile": False},
-    "compiled": {"precision": "bf16-mixed", "channels_last": True, "compile": True},
-}
+#: Steps the bf16 copy is timed for where bf16 is emulated (then dropped: its EPE is not measured).
+EMULATED_STEPS = 8
 
-#: (figure suffix, title, side a, side b, what the ratio means)
-COMPARISONS = [
-    ("bf16_vs_fp32", "bf16 autocast vs fp32", "base", "fp32", "bf16 step time / fp32 step time"),
-    (
-        "channels_last",
-        "channels-last vs contiguous (NCHW) encoder",
-        "base",
-        "nchw",
-        "channels-last step time / NCHW step time (both bf16)",
-    ),
-    (
-        "compile",
-        "torch.compile(encoder) vs eager",
-        "compiled",
-        "base",
-        "compiled step time / eager step time (both bf16)",
-    ),
-]
+
+def variants(default: str) -> dict[str, dict[str, Any]]:
+    """The four copies around the machine's default precision ``default`` (``bf16-mixed`` or ``32-true``)."""
+    other = "32-true" if default == "bf16-mixed" else "bf16-mixed"
+    return {
+        "base": {"precision": default, "channels_last": True, "compile": False},
+        "other": {"precision": other, "channels_last": True, "compile": False},
+        "nchw": {"precision": default, "channels_last": False, "compile": False},
+        "compiled": {"precision": default, "channels_last": True, "compile": True},
+    }
+
+
+def comparisons(default: str) -> list[tuple[str, str, str, str, str]]:
+    """(figure suffix, title, side a, side b, what the ratio means) for the copies of :func:`variants`."""
+    bf16, fp32 = ("base", "other") if default == "bf16-mixed" else ("other", "base")
+    short = "bf16" if default == "bf16-mixed" else "fp32"
+    return [
+        ("bf16_vs_fp32", "bf16 autocast vs fp32", bf16, fp32, "bf16 step time / fp32 step time"),
+        (
+            "channels_last",
+            "channels-last vs contiguous (NCHW) encoder",
+            "base",
+            "nchw",
+            f"channels-last step time / NCHW step time (both {short})",
+        ),
+        (
+            "compile",
+            "torch.compile(encoder) vs eager",
+            "compiled",
+            "base",
+            f"compiled step time / eager step time (both {short})",
+        ),
+    ]
 
 
 def _evaluate(module: Any, loop: common.PlainLoop, loader: Any, limit: int | None) -> float:
@@ -71,10 +88,15 @@ def _evaluate(module: Any, loop: common.PlainLoop, loader: Any, limit: int | Non
 
 
 def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
+    from handpose.utils.hardware import auto_precision, cpu_has_native_bf16
+
     cfg = common.ctx_config(ctx)
     steps = max(2, ctx.steps or ctx.pick(4, 200))
     warmup = min(ctx.pick(1, 5), steps - 1)  # the first step of the compiled copy compiles: never timed
-    names = [n for n in VARIANTS if not (ctx.quick and VARIANTS[n]["compile"])]
+    default = auto_precision("cpu")
+    emulated = not cpu_has_native_bf16()
+    copies = variants(default)
+    names = [n for n in copies if not (ctx.quick and copies[n]["compile"])]
     compile_note: str | None = (
         "skipped under --quick: compiling the encoder takes about a minute per stage on a "
         "2-core CPU; the full run measures it"
@@ -84,7 +106,7 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
     modules, loops = {}, {}
     with common.quiet():
         for name in names:
-            v = VARIANTS[name]
+            v = copies[name]
             modules[name] = common.build_stage(cfg, stage, channels_last=v["channels_last"])
             if v["compile"]:
                 modules[name].prior.encoder.compile()
@@ -92,7 +114,11 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
     dm = ctx.cached(f"dm:{id(cfg)}", lambda: common.datamodule(cfg))
     batches = common.cycle(dm.train_dataloader())
     times: dict[str, list[float]] = {n: [] for n in names}
+    bf16_copy = next(n for n in names if copies[n]["precision"] == "bf16-mixed")
+    dropped: set[str] = set()
     for i in range(steps):
+        if emulated and i == warmup + EMULATED_STEPS and bf16_copy in loops:
+            loops.pop(bf16_copy), dropped.add(bf16_copy)  # timed enough; training it to the end would take hours
         batch = next(batches)
         k = i % len(names)
         for name in list(names[k:] + names[:k]):
@@ -102,7 +128,7 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
             try:
                 loops[name].step(batch, i)
             except Exception as e:  # noqa: BLE001 - a compile failure must not stop the other variants
-                if not VARIANTS[name]["compile"]:
+                if not copies[name]["compile"]:
                     raise
                 compile_note = (
                     f"torch.compile failed on this machine ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
@@ -112,9 +138,11 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
             if i >= warmup:
                 times[name].append((time.perf_counter() - t0) * 1e3)
     val_limit = ctx.pick(2, None)
-    epe = {}
+    epe: dict[str, float | None] = {name: None for name in dropped}
     for name, module in modules.items():
-        if VARIANTS[name]["compile"]:
+        if name in dropped:
+            continue
+        if copies[name]["compile"]:
             module.prior.encoder._compiled_call_impl = None  # eager evaluation of the same weights
         epe[name] = _evaluate(module, loops[name], dm.val_dataloader(), val_limit)
     bs = int(cfg.data.batch_size)
@@ -127,25 +155,35 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
         "timed_steps": steps - warmup,
         "seed": int(cfg.seed),
         "val_batches": "all" if val_limit is None else val_limit,
+        "default_precision": default,
+        "bf16_native": not emulated,
     }
     out = []
-    for suffix, title, a, b, meaning in COMPARISONS:
+    for suffix, title, a, b, meaning in comparisons(default):
         fig_id = f"precision.{stage}.{suffix}"
-        if a not in loops or b not in loops:
+        if a not in times or b not in times or not times[a] or not times[b]:
             out.append(skipped(ctx, fig_id, f"stage {stage}: {title}", compile_note or "not measured"))
             continue
 
         def side(name: str) -> dict[str, Any]:
-            v = VARIANTS[name]
+            v = copies[name]
             label = f"{v['precision']}, {'channels-last' if v['channels_last'] else 'NCHW'}" + (
                 ", compiled" if v["compile"] else ""
             )
             return timed_side(label, times[name], "ms/step", epe_mm=epe[name])
 
+        def epe_text(name: str) -> str:
+            return "not measured" if epe[name] is None else f"{epe[name]:.2f} mm"
+
         notes = [
-            f"validation EPE after {steps} steps: {epe[a]:.2f} mm ({a}) vs {epe[b]:.2f} mm ({b}); "
-            f"the median step of {len(times[a])} timed steps"
+            f"validation EPE after {steps} steps: {epe_text(a)} ({a}) vs {epe_text(b)} ({b}); "
+            f"the median step of {len(times[a])} (a) and {len(times[b])} (b) timed steps"
         ]
+        if a in dropped or b in dropped:
+            notes.append(
+                f"bf16 is emulated on this CPU (no AMX or AVX-512 BF16): the bf16 copy was timed over its first "
+                f"{EMULATED_STEPS} steps and not trained further, so it has no EPE"
+            )
         out.append(
             figure(
                 ctx,
@@ -153,7 +191,7 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
                 f"stage {stage}: {title}",
                 side(a),
                 side(b),
-                len(times[a]),
+                min(len(times[a]), len(times[b])),
                 meaning,
                 "lower",
                 settings=settings,
