@@ -3,28 +3,21 @@
 from __future__ import annotations
 
 from hydra import compose, initialize_config_dir
-from hydra.core.hydra_config import HydraConfig
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig
 
-from handpose.utils.config import CONFIG_DIR, register_resolvers
+from handpose.utils.config import CONFIG_DIR, compose_run, register_resolvers
 
 
 def compose_train(overrides: list[str], output_dir: str | None = None, cache_dir: str | None = None) -> DictConfig:
-    """``train.yaml`` with ``overrides``, the run folder set to ``output_dir`` (as Hydra would at launch)."""
+    """``train.yaml`` with ``overrides``. Without ``output_dir``: as composed, Hydra's own config included. With it:
+    :func:`handpose.utils.config.compose_run` with that run folder, the run index below it unless an override sets
+    ``paths.log_dir`` (never the checkout's ``outputs/``, where the stage index of reuse_stages lives)."""
+    if output_dir is not None:
+        own_log_dir = any(o.startswith("paths.log_dir=") for o in overrides)
+        return compose_run(overrides, output_dir, cache_dir, log_dir=None if own_log_dir else f"{output_dir}/.logs")
     register_resolvers()
     with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = compose("train", overrides=overrides, return_hydra_config=True)
-    if output_dir is not None:
-        HydraConfig.instance().set_config(cfg)
-        with open_dict(cfg):
-            cfg.paths.output_dir = output_dir
-            if not any(o.startswith("paths.log_dir=") for o in overrides):
-                # never the checkout's outputs/ (the stage index of reuse_stages lives there)
-                cfg.paths.log_dir = f"{output_dir}/.logs"
-            if cache_dir is not None:
-                cfg.paths.cache_dir = cache_dir
-            del cfg.hydra
-    return cfg
+        return compose("train", overrides=overrides, return_hydra_config=True)
 
 
 def random_batch(size: int = 4, image_size: int = 64, seed: int = 0) -> dict:

@@ -74,3 +74,51 @@ def test_every_experiment_builds_its_stage_modules(experiment, tmp_path, mano_fi
     expected = DeformationFC if cfg.model.deformation == "fc" else DeformationGCN
     assert isinstance(module.deform, expected)
     assert type(module.critic).__name__ == {"multi": "MultiSourceCritic", "single": "SingleSourceCritic"}[cfg.model.critic]
+
+
+def test_compose_run_sets_the_run_up_as_the_command_line_does(tmp_path, monkeypatch):
+    """The public composer notebooks and benchmarks use: Hydra's run folder under the project root (HANDPOSE_ROOT)
+    and the task name of the experiment, as `python -m handpose.train +experiment=smoke` would choose them; or the
+    folders given."""
+    from pathlib import Path
+
+    from hydra.core.hydra_config import HydraConfig
+
+    from handpose.utils.config import compose_run
+
+    monkeypatch.setenv("HANDPOSE_ROOT", str(tmp_path))
+    cfg = compose_run(["+experiment=smoke"])
+    run_dir = Path(cfg.paths.output_dir)
+    assert run_dir.parent == tmp_path / "outputs" / cfg.task_name / "runs"
+    assert cfg.task_name == "smoke"
+    assert "hydra" not in cfg and list(HydraConfig.get().overrides.task) == ["+experiment=smoke"]
+    assert cfg.paths.log_dir == str(tmp_path / "outputs")
+
+    cfg = compose_run(["seed=3"], output_dir=tmp_path / "run", cache_dir=tmp_path / "cache", log_dir=tmp_path / "idx")
+    assert (cfg.paths.output_dir, cfg.paths.cache_dir, cfg.paths.log_dir, cfg.seed) == (
+        str(tmp_path / "run"), str(tmp_path / "cache"), str(tmp_path / "idx"), 3,
+    )  # fmt: skip
+    assert list(HydraConfig.get().overrides.task) == ["seed=3"] and cfg.task_name == "train"
+
+
+def test_stage_table_markdown_known_answer():
+    from handpose.train import stage_table_markdown
+
+    summary = {
+        "stages": [
+            {"stage": "prior", "best_val_epe": 40.123, "test_epe": 40.38, "test_auc": 0.4567, "test_epe_prior": None,
+             "protocol": "root_relative", "protocols": {"root_relative": 40.38, "procrustes": 16.04}, "minutes": 6.66},
+            {"stage": "generator", "best_val_epe": 38.0, "test_epe": 38.43, "test_auc": 0.5, "test_epe_prior": 40.38,
+             "protocol": "root_relative", "protocols": {"root_relative": 38.43, "procrustes": 15.5}, "minutes": 2.6},
+        ],
+        "mean_pose_baseline_test_epe": 75.18,
+    }  # fmt: skip
+    lines = stage_table_markdown(summary).splitlines()
+    assert lines[0] == "**test EPE per stage (mm; 2D in px) - headline: root_relative**"
+    assert lines[2:7] == [
+        "| stage | val | test | AUC | prior | PA | min |",
+        "|---|---|---|---|---|---|---|",
+        "| prior | 40.12 | 40.38 | 0.457 | - | 16.04 | 6.7 |",
+        "| generator | 38.00 | 38.43 | 0.500 | 40.38 | 15.50 | 2.6 |",
+        "| mean pose | - | 75.18 | - | - | - | - |",
+    ]

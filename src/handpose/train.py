@@ -409,29 +409,51 @@ def _finish_wandb(loggers: list[Any]) -> None:
 SHORT = {"root_relative": "root-rel", "root_scale": "scaled", "procrustes": "PA", "pixel2d": "2D px", "tips": "tips"}
 
 
-def _print_summary(summary: dict[str, Any]) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
+def stage_table(summary: dict[str, Any]) -> tuple[str, list[str], list[list[str]]]:
+    """``summary.json``'s stage rows as ``(title, header, rows)`` of formatted cells: what a run prints at its end
+    and what :func:`stage_table_markdown` writes (test EPE in mm, 2D protocols in px; AUC; minutes)."""
     protocols = sorted({p for r in summary["stages"] for p in r.get("protocols", {})})
     headline = next((r.get("protocol") for r in summary["stages"] if r.get("protocol")), None)
     others = [p for p in protocols if p != headline]
-    table = Table(title=f"test EPE per stage (mm; 2D in px) - headline: {headline}", title_justify="left")
-    for col in ["stage", "val", "test", "AUC", "prior", *[SHORT.get(p, p) for p in others], "min"]:
-        table.add_column(col, justify="right")
+    header = ["stage", "val", "test", "AUC", "prior", *[SHORT.get(p, p) for p in others], "min"]
 
     def fmt(x: Any, digits: int = 2) -> str:
         return "-" if x is None else f"{x:.{digits}f}"
 
-    for r in summary["stages"]:
-        table.add_row(
-            r["stage"], fmt(r["best_val_epe"]), fmt(r.get("test_epe")), fmt(r.get("test_auc"), 3), fmt(r.get("test_epe_prior")),
-            *[fmt(r.get("protocols", {}).get(p)) for p in others], fmt(r["minutes"], 1),
-        )  # fmt: skip
+    rows = [
+        [r["stage"], fmt(r["best_val_epe"]), fmt(r.get("test_epe")), fmt(r.get("test_auc"), 3), fmt(r.get("test_epe_prior")),
+         *[fmt(r.get("protocols", {}).get(p)) for p in others], fmt(r["minutes"], 1)]
+        for r in summary["stages"]
+    ]  # fmt: skip
     if summary.get("mean_pose_baseline_test_epe") is not None:
-        table.add_row("mean pose", "-", fmt(summary["mean_pose_baseline_test_epe"]), *["-"] * (len(others) + 3))
+        rows.append(["mean pose", "-", fmt(summary["mean_pose_baseline_test_epe"]), *["-"] * (len(others) + 3)])
+    return f"test EPE per stage (mm; 2D in px) - headline: {headline}", header, rows
+
+
+#: What the columns of :func:`stage_table` are, printed under it.
+STAGE_TABLE_LEGEND = "val: best validation EPE; prior: the stage's own prior; mean pose: always the training mean"
+
+
+def stage_table_markdown(summary: dict[str, Any]) -> str:
+    """:func:`stage_table` as a Markdown table, its title and legend around it."""
+    title, header, rows = stage_table(summary)
+    lines = [f"**{title}**", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return "\n".join([*lines, "", STAGE_TABLE_LEGEND])
+
+
+def _print_summary(summary: dict[str, Any]) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    title, header, rows = stage_table(summary)
+    table = Table(title=title, title_justify="left")
+    for col in header:
+        table.add_column(col, justify="right")
+    for row in rows:
+        table.add_row(*row)
     Console(width=100).print(table)
-    print("val: best validation EPE; prior: the stage's own prior; mean pose: always the training mean")
+    print(STAGE_TABLE_LEGEND)
     print(f"run folder: {summary['output_dir']} (every number in summary.json)")
 
 

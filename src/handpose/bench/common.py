@@ -33,31 +33,12 @@ STAGES = ("prior", "generator", "adversarial")
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def compose(overrides: list[str], output_dir: str | None = None, cache_dir: str | None = None) -> Any:
-    """``conf/train.yaml`` with ``overrides``; the run folder set to ``output_dir`` (as Hydra does at launch, so
-    :func:`handpose.train.run` can write there) and the render cache to ``cache_dir``."""
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-    from hydra.core.hydra_config import HydraConfig
-    from omegaconf import open_dict
+def compose(overrides: list[str], output_dir: str, cache_dir: str | None = None) -> Any:
+    """``conf/train.yaml`` with ``overrides`` (:func:`handpose.utils.config.compose_run`), the run folder set to
+    ``output_dir`` and the run index below it (never the checkout's ``outputs/``), the render cache to ``cache_dir``."""
+    from handpose.utils.config import compose_run
 
-    from handpose.utils.config import CONFIG_DIR, register_resolvers
-
-    register_resolvers()
-    if GlobalHydra.instance().is_initialized():
-        GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
-        cfg = hydra_compose("train", overrides=list(overrides), return_hydra_config=True)
-    HydraConfig.instance().set_config(cfg)
-    with open_dict(cfg):
-        if output_dir is not None:
-            cfg.paths.output_dir = output_dir
-            cfg.paths.log_dir = f"{output_dir}/.logs"  # never the checkout's outputs/ (reuse_stages' index lives there)
-        if cache_dir is not None:
-            cfg.paths.cache_dir = cache_dir
-        del cfg.hydra
-    return cfg
+    return compose_run(overrides, output_dir=output_dir, cache_dir=cache_dir, log_dir=f"{output_dir}/.logs")
 
 
 def ctx_config(ctx: Context, *more: str) -> Any:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +75,43 @@ def register_resolvers() -> None:
     for name, fn in resolvers.items():
         if not OmegaConf.has_resolver(name):
             OmegaConf.register_new_resolver(name, fn)
+
+
+def compose_run(
+    overrides: Sequence[str] = (),
+    output_dir: str | os.PathLike[str] | None = None,
+    cache_dir: str | os.PathLike[str] | None = None,
+    log_dir: str | os.PathLike[str] | None = None,
+) -> DictConfig:
+    """``conf/train.yaml`` with Hydra ``overrides``, set up as ``python -m handpose.train`` launches it — for code that
+    calls :func:`handpose.train.run` itself (notebooks, benchmarks, tests).
+
+    Hydra's runtime config is registered (a run reads its task name and the overrides it records in
+    ``summary.json`` from it) and then dropped from the returned config. ``paths.output_dir`` is the run folder:
+    Hydra's ``outputs/<task_name>/runs/<time>`` under the project root as on the command line, or ``output_dir``.
+    ``cache_dir`` moves the render cache (``paths.cache_dir``); ``log_dir`` moves ``paths.log_dir``, where runs keep
+    the stage index :func:`handpose.train.run` reuses stages from (pass a scratch folder to keep a throw-away run out
+    of the checkout's ``outputs/``).
+    """
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import open_dict
+
+    register_resolvers()
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=list(overrides), return_hydra_config=True)
+    HydraConfig.instance().set_config(cfg)
+    with open_dict(cfg):
+        cfg.paths.output_dir = str(cfg.hydra.run.dir) if output_dir is None else os.fspath(output_dir)
+        if cache_dir is not None:
+            cfg.paths.cache_dir = os.fspath(cache_dir)
+        if log_dir is not None:
+            cfg.paths.log_dir = os.fspath(log_dir)
+        del cfg.hydra
+    return cfg
 
 
 MANO_DOWNLOAD_URL = "https://mano.is.tue.mpg.de"
