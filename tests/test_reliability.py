@@ -62,3 +62,40 @@ def test_training_learns(tmp_path, cache_dir):
     summary = run(compose_train(overrides, output_dir=str(tmp_path), cache_dir=cache_dir))
     epe, baseline = summary["stages"][0]["test_epe"], summary["mean_pose_baseline_test_epe"]
     assert epe < 0.75 * baseline, (epe, baseline)
+
+
+@pytest.mark.parametrize("ours", [False, True], ids=["lightning", "handpose"])
+def test_metrics_history_survives_a_kill_during_the_header_rewrite(tmp_path, monkeypatch, ours):
+    """Lightning's CSV writer rewrites metrics.csv in place when new columns appear (the end of a first epoch); a
+    write that dies there (a kill, a full disk) leaves Lightning's file truncated and ours as it was."""
+    import csv as csv_module
+
+    from lightning.pytorch.loggers import CSVLogger as LightningCSVLogger
+
+    from handpose.callbacks import CSVLogger
+
+    logger = (CSVLogger if ours else LightningCSVLogger)(save_dir=str(tmp_path), name="csv", version=0)
+    for step in range(3):
+        logger.log_metrics({"epoch": 0, "train/loss_step": 10.0 - step}, step=step)
+    logger.save()
+    path = tmp_path / "csv" / "version_0" / "metrics.csv"
+    before = path.read_text()
+    assert before.count("\n") == 4  # header + 3 rows
+
+    def dies(self, rows):
+        raise OSError("killed mid-write")
+
+    monkeypatch.setattr(csv_module.DictWriter, "writerows", dies)
+    logger.log_metrics({"epoch": 0, "val/epe": 50.0}, step=2)  # a new column: the header is rewritten
+    with pytest.raises(OSError, match="killed mid-write"):
+        logger.save()
+    if ours:
+        assert path.read_text() == before
+        assert not [p.name for p in path.parent.iterdir() if p.name != "metrics.csv"]  # no temporary file left
+    else:
+        assert path.read_text().count("\n") <= 1  # the defect the handpose logger removes: the rows are gone
+    monkeypatch.undo()
+    logger.save()
+    if ours:
+        rows = list(csv_module.DictReader(path.open(newline="")))
+        assert [r["step"] for r in rows] == ["0", "1", "2", "2"] and rows[-1]["val/epe"] == "50.0"

@@ -91,13 +91,33 @@ def reference(tmp_path_factory, cache_dir) -> Path:
     return run
 
 
+def _first_epoch_done(stage_dir: Path) -> bool:
+    """The stage's first ``last.ckpt`` is written *and* its first epoch's rows are on disk.
+
+    Lightning writes the epoch's ``last.ckpt`` in ``on_train_epoch_end`` and logs the epoch's aggregated training
+    metrics (``train/loss_epoch``) just after it; a kill in those few milliseconds leaves a checkpoint of epoch 0
+    whose ``train/loss_epoch`` row was never written, and the resumed fit (from epoch 1) cannot log it again
+    (docs/reliability.md names this gap). The kill waits for the row, so the test checks what resume guarantees.
+    (That logging also rewrites the file with new columns; a kill during the rewrite is covered by
+    ``test_reliability.py::test_metrics_history_survives_a_kill_during_the_header_rewrite``.)
+    """
+    metrics = stage_dir / "csv" / "version_0" / "metrics.csv"
+    if not (stage_dir / "checkpoints" / "last.ckpt").is_file() or not metrics.is_file():
+        return False
+    try:
+        with metrics.open(newline="") as fh:
+            return any(r.get("epoch") == "0" and r.get("train/loss_epoch") for r in csv.DictReader(fh))
+    except (OSError, csv.Error):
+        return False
+
+
 @pytest.mark.parametrize(
     "what, ready, same_command",
     [
-        ("stage I's first epoch checkpoint", lambda run: (run / "prior" / "checkpoints" / "last.ckpt").is_file(), False),
+        ("stage I's first epoch checkpoint", lambda run: _first_epoch_done(run / "prior"), False),
         ("stage I finished", lambda run: len(_summary(run).get("stages", [])) == 1, False),
         # resumed by launching the same command into the same folder again (what a SLURM requeue does)
-        ("stage III's first epoch checkpoint", lambda run: (run / "adversarial" / "checkpoints" / "last.ckpt").is_file(), True),
+        ("stage III's first epoch checkpoint", lambda run: _first_epoch_done(run / "adversarial"), True),
     ],
     ids=["during-stage-I", "between-stages", "during-stage-III-requeued"],
 )

@@ -6,7 +6,9 @@ resumable and readable).
 - :class:`AtomicCheckpointIO` — checkpoints written to a temporary file in the same folder and renamed over the
   target, so a crash mid-write leaves the previous checkpoint intact;
 - :class:`EpochLine` — one line per epoch (stage, epoch, train loss, validation EPE, time) in the console and in
-  ``train.log``.
+  ``train.log``;
+- :class:`CSVLogger` — Lightning's CSV logger with ``metrics.csv`` rewritten atomically when its columns change, so
+  a killed run keeps its metric history (``logger=csv`` and the default select it).
 """
 
 from __future__ import annotations
@@ -19,9 +21,12 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
+from lightning.fabric.loggers.logger import rank_zero_experiment
+from lightning.pytorch.loggers import CSVLogger as _LightningCSVLogger
+from lightning.pytorch.loggers.csv_logs import ExperimentWriter as _CSVExperimentWriter
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 
-from handpose.utils.io import atomic_save
+from handpose.utils.io import atomic_open, atomic_save
 
 log = logging.getLogger("handpose.train")
 
@@ -115,3 +120,45 @@ class EpochLine(L.Callback):
         val_text = f"{float(val):.2f}" if val is not None and trainer.num_val_batches else "-"
         log.info("stage %s epoch %s: train loss %s  val EPE %s  %.1f s", self.stage, epoch, loss, val_text,
                  time.time() - self._start)  # fmt: skip
+
+
+class _AtomicMetricsWriter(_CSVExperimentWriter):
+    """Lightning's CSV writer, except that a header change rewrites ``metrics.csv`` to a temporary file in the same
+    folder and renames it over the old one: Lightning truncates the file and writes it again, so a kill in between
+    left a stage's metric history empty (found by the resume test, at the end of a first epoch, where the epoch's
+    aggregated metrics add columns). A save that fails keeps the columns it did not write pending."""
+
+    def save(self) -> None:
+        keys = list(self.metrics_keys)
+        try:
+            super().save()
+        except BaseException:
+            self.metrics_keys = keys  # a failed save did not write the new columns: the next one must rewrite
+            raise
+
+    def _rewrite_with_new_header(self, fieldnames: list[str]) -> None:
+        import csv
+
+        from lightning.fabric.utilities.cloud_io import _is_local_file_protocol
+
+        if not _is_local_file_protocol(self.metrics_file_path):
+            return super()._rewrite_with_new_header(fieldnames)
+        with open(self.metrics_file_path, newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        with atomic_open(self.metrics_file_path, "w") as fh:  # os.fdopen: no newline translation on POSIX
+            writer = csv.DictWriter(fh, fieldnames=fieldnames)
+            writer.writeheader()
+            writer.writerows(rows)
+
+
+class CSVLogger(_LightningCSVLogger):
+    """:class:`lightning.pytorch.loggers.CSVLogger` whose ``metrics.csv`` is never left truncated by a kill
+    (:class:`_AtomicMetricsWriter`); ``conf/logger/csv.yaml`` selects it."""
+
+    @property
+    @rank_zero_experiment
+    def experiment(self) -> _CSVExperimentWriter:
+        if self._experiment is None:
+            self._fs.makedirs(self.root_dir, exist_ok=True)
+            self._experiment = _AtomicMetricsWriter(log_dir=self.log_dir)
+        return self._experiment

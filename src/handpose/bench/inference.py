@@ -10,8 +10,8 @@ process's torch threads. ONNX Runtime: CPU execution provider, ``intra_op_num_th
 
 MediaPipe (optional, ``pip install -e ".[bench]"``: ``mediapipe==0.10.30``): the Tasks API ``HandLandmarker`` in
 IMAGE mode, one hand, on the whole rendered image (it finds the hand itself; ours gets the crop around the known
-joints). Wheels from 0.10.30 on ship no model files, and nothing may be downloaded from Google's model storage here,
-so the ``.task`` bundle is assembled at benchmark time (:func:`mediapipe_bundle`) from the full palm-detection and
+joints). Wheels from 0.10.30 on ship no model files (Google publishes ``hand_landmarker.task`` as a separate
+download, out of reach of a machine that sees only the package index), so the ``.task`` bundle is assembled at benchmark time (:func:`mediapipe_bundle`) from the full palm-detection and
 hand-landmark ``.tflite`` files of the ``mediapipe==0.10.21`` wheel — fetched with ``pip download``, never
 installed, sha256-checked — and kept in the render cache folder (never committed). Without mediapipe, or without
 the model files, the figures are skipped with the reason.
@@ -200,7 +200,11 @@ def models_from_package(root: Path) -> dict[str, bytes]:
 
 
 def download_model_wheel(dest: Path) -> Path:
-    """``pip download`` the last mediapipe wheel that ships the models (no dependencies, ~36 MB) into ``dest``."""
+    """``pip download`` the last mediapipe wheel that ships the models (no dependencies, ~36 MB) into ``dest``.
+
+    Always the CPython 3.11 x86-64 Linux wheel: only its ``.tflite`` files are read, and they are the same on every
+    platform, so this works on any machine that reaches the package index.
+    """
     import subprocess
     import sys
 

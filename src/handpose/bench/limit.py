@@ -39,6 +39,7 @@ def count_flops(fn: Any) -> int:
 
 def run_limit(ctx: Context) -> list[dict[str, Any]]:
     from handpose.models.backbone import ResNetEncoder
+    from handpose.utils.hardware import cpu_has_native_bf16
 
     cfg = common.ctx_config(ctx)
     device = torch.device(ctx.device)
@@ -46,8 +47,6 @@ def run_limit(ctx: Context) -> list[dict[str, Any]]:
     torch.manual_seed(0)
     encoder = ResNetEncoder(backbone).to(device).to(memory_format=torch.channels_last).train()
     image = torch.randn(bs, 3, size, size, device=device).contiguous(memory_format=torch.channels_last)
-    from handpose.utils.hardware import cpu_has_native_bf16
-
     n = ctx.pick(1024, 2048)
     emulated = device.type == "cpu" and not cpu_has_native_bf16()
     sizes = {torch.bfloat16: min(n, 512) if emulated else n, torch.float32: n}

@@ -6,8 +6,8 @@ batches of the synthetic training set, one step each per batch in rotating order
 (:class:`~handpose.bench.common.PlainLoop`); every step is timed, the first ``warmup`` steps (which include
 compilation for the compiled copy) are not counted. Then each copy is evaluated on the validation split in its own
 precision (root-relative EPE, mm), so a speed-up that costs accuracy shows next to it. The copies vary one setting
-each around the default that ``trainer.precision`` resolves to on this machine
-(:func:`handpose.utils.hardware.auto_precision`):
+each around the stage's ``trainer.precision`` — by default what it resolves to on this machine
+(:func:`handpose.utils.hardware.auto_precision`), or a ``trainer.precision=`` override given to the benchmark:
 
 * ``base``: the default (``bf16-mixed`` where bf16 is native, else ``32-true``; channels-last encoder, eager);
 * ``other``: the other precision;
@@ -93,7 +93,9 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
     cfg = common.ctx_config(ctx)
     steps = max(2, ctx.steps or ctx.pick(4, 200))
     warmup = min(ctx.pick(1, 5), steps - 1)  # the first step of the compiled copy compiles: never timed
-    default = auto_precision("cpu")
+    default = common.precision_of(cfg, stage)  # the machine's choice unless trainer.precision= says otherwise
+    if default not in ("bf16-mixed", "32-true"):
+        default = auto_precision("cpu")
     emulated = not cpu_has_native_bf16()
     copies = variants(default)
     names = [n for n in copies if not (ctx.quick and copies[n]["compile"])]
