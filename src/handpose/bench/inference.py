@@ -217,7 +217,7 @@ def download_model_wheel(dest: Path) -> Path:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, check=False)
     except (OSError, subprocess.TimeoutExpired) as err:
         raise BundleUnavailable(f"`pip download {MEDIAPIPE_MODEL_WHEEL}` did not run ({err})") from err
-    wheels = sorted(dest.glob("mediapipe-0.10.21-*.whl"))
+    wheels = sorted(dest.glob(MEDIAPIPE_MODEL_WHEEL.replace("==", "-") + "-*.whl"))
     if proc.returncode != 0 or not wheels:
         last = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
         raise BundleUnavailable(f"`pip download {MEDIAPIPE_MODEL_WHEEL}` failed: {last[0]}")
@@ -281,7 +281,6 @@ def run_mediapipe(ctx: Context) -> list[dict[str, Any]]:
         "inference.mediapipe.vs_generator",
         "generator (default model) vs MediaPipe hand landmarker, batch 1",
     )
-    os.environ.setdefault("GLOG_minloglevel", "2")  # MediaPipe's C++ log lines (read at its first import) say nothing useful
     try:
         import mediapipe  # noqa: F401
     except ImportError:
