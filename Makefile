@@ -2,17 +2,24 @@
 PYTHON ?= python3.11
 VENV   ?= .venv
 PY     := $(VENV)/bin/python
-STAMP  := $(VENV)/.installed
+STAMP  := $(VENV)/.installed-runtime
+DEV    := $(VENV)/.installed
 
 .PHONY: install train smoke test test-fast bench clean
 
+# What running the method needs (`make train`, `make smoke`): the project and its dependencies.
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet -e .
 	touch $(STAMP)
 
-install: $(STAMP)
+# Everything (tests, notebooks, MediaPipe for `make bench`): the `dev` extras on top, about 45 s more.
+$(DEV): $(STAMP)
+	$(PY) -m pip install --quiet -e ".[dev]"
+	touch $(DEV)
+
+install: $(DEV)
 
 ## the main job: stages on the embedded hand model and synthetic data
 train: $(STAMP)
@@ -22,13 +29,13 @@ smoke: $(STAMP)
 	$(PY) -m handpose.train +experiment=smoke $(ARGS)
 
 ## the whole test suite (what CI runs)
-test: $(STAMP)
+test: $(DEV)
 	WANDB_MODE=disabled $(PY) -m pytest -q $(ARGS)
 
-test-fast: $(STAMP)
+test-fast: $(DEV)
 	WANDB_MODE=disabled $(PY) -m pytest -q -m "not slow" $(ARGS)
 
-bench: $(STAMP)
+bench: $(DEV)
 	$(PY) -m handpose.bench $(ARGS)
 
 clean:

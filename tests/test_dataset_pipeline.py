@@ -102,3 +102,62 @@ def test_training_on_a_mix_of_datasets(fixture_roots):
     assert len(dm.datasets["val"]) == len(read_records("stb", fixture_roots["stb"], "val"))  # validation stays on STB
     sample = dm.datasets["train"][n_stb]  # an RHD sample through the same builder
     assert sample["image"].shape == (3, 128, 128) and bool(sample["has3d"])
+
+
+def _training_samples(dm, epochs=2):
+    """Every training sample of ``epochs`` epochs, each with its own seeded augmentation (the training loader's)."""
+    from handpose.data.sampler import sample_rng
+
+    ds = dm.datasets["train"]
+    return [ds.sample(i, sample_rng(7, e, i)) for e in range(epochs) for i in range(len(ds))]
+
+
+def test_decoded_image_cache_gives_the_same_samples_and_reads_each_file_once(fixture_roots, tmp_path):
+    import shutil
+
+    import torch
+
+    from handpose.data.datamodule import HandDataModule
+
+    root = tmp_path / "stb"
+    shutil.copytree(fixture_roots["stb"], root)
+    kw = dict(name="stb", root=str(root), val_split=None, test_split=None, num_workers=0)
+    plain = HandDataModule(**kw, image_cache_mb=0)
+    cached = HandDataModule(**kw, image_cache_mb=64)
+    plain.setup("fit"), cached.setup("fit")
+    reference = _training_samples(plain)
+    got = _training_samples(cached)
+    assert len(got) == len(reference) > 0
+    for a, b in zip(reference, got):
+        assert set(a) == set(b)
+        for key, value in a.items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(value, b[key]), key
+            else:
+                assert value == b[key], key
+    cache = cached.datasets["train"].load_image
+    paths = {r.image_path for r in cached.datasets["train"].records}
+    assert cache.enabled and set(cache.images) == paths
+    assert all(not image.flags.writeable for image in cache.images.values())
+    # Every file was read once: with the images gone from disk the cached split still loads, the uncached one fails.
+    from handpose.data.record import DatasetError
+    from handpose.data.sampler import sample_rng
+
+    shutil.rmtree(root / "images")
+    assert torch.equal(cached.datasets["train"].sample(0, sample_rng(7, 0, 0))["image"], reference[0]["image"])
+    with pytest.raises(DatasetError, match="does not exist"):
+        plain.datasets["train"][0]
+
+
+def test_decoded_image_cache_stays_off_when_the_split_does_not_fit(fixture_roots, tmp_path):
+    from handpose.data.datamodule import HandDataModule
+
+    records_mb = 1e-3  # far below one 640 x 480 image
+    dm = HandDataModule(name="stb", root=fixture_roots["stb"], val_split=None, test_split=None, num_workers=0,
+                        image_cache_mb=records_mb)  # fmt: skip
+    dm.setup("fit")
+    dm.datasets["train"][0], dm.datasets["train"][1]
+    cache = dm.datasets["train"].load_image
+    assert cache.enabled is False and cache.images == {} and cache.nbytes == 0
+    with pytest.raises(ValueError, match="data.image_cache_mb must be >= 0"):
+        HandDataModule(name="stb", root=fixture_roots["stb"], image_cache_mb=-1)

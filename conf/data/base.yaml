@@ -26,6 +26,9 @@ eval_batch_size: 64
 # Data-loader workers chosen for the machine: 0 (load in the training process) with <= 2 usable cores, else
 # min(4, cores // 2) (handpose.utils.hardware). Set a number to choose.
 num_workers: ${handpose_workers:4}
+# Keep a split's decoded images in memory when all of them fit in this many MiB (per loader process; the default
+# run's 3 000 training renders take 141 MiB); larger splits are read from disk every time. 0: always from disk.
+image_cache_mb: 512
 # The dataset's standard protocol (headline val/epe, test/epe) and every protocol reported at test time.
 protocol: root_relative
 eval_protocols: [root_relative, root_scale, procrustes, pixel2d]

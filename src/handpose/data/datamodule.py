@@ -12,7 +12,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSampler
 
-from handpose.data.image_io import load_image
+from handpose.data.image_io import DecodedImages
 from handpose.data.record import DatasetError, HandRecord
 from handpose.data.registry import read_records
 from handpose.data.sample import AugmentConfig, SampleBuilder
@@ -41,10 +41,14 @@ class UnpaddedDistributedSampler(DistributedSampler):
 class HandDataset(Dataset):
     """Records + the shared sample builder. Indexed directly (evaluation) it builds un-augmented samples in a fixed
     way; the training loader reads it through :class:`~handpose.data.sampler.SeededSamples`, which gives every
-    sample its augmentation generator from ``(seed, epoch, index)``."""
+    sample its augmentation generator from ``(seed, epoch, index)``. ``image_cache_bytes`` > 0 keeps the decoded
+    images in memory when they all fit (:class:`~handpose.data.image_io.DecodedImages`)."""
 
-    def __init__(self, records: list[HandRecord], builder: SampleBuilder, augment: bool) -> None:
+    def __init__(
+        self, records: list[HandRecord], builder: SampleBuilder, augment: bool, image_cache_bytes: int = 0
+    ) -> None:
         self.records, self.builder, self.augment = records, builder, augment
+        self.load_image = DecodedImages([r.image_path for r in records], image_cache_bytes)
 
     def __len__(self) -> int:
         return len(self.records)
@@ -52,7 +56,7 @@ class HandDataset(Dataset):
     def sample(self, index: int, rng: np.random.Generator | None) -> dict[str, Any]:
         """Sample ``index`` built with ``rng`` (used only when this dataset augments)."""
         record = self.records[index]
-        image = load_image(record.image_path)
+        image = self.load_image(record.image_path)
         sample = self.builder(record, image, rng if self.augment else None)
         sample["index"] = index
         return sample
@@ -83,6 +87,8 @@ class HandDataModule(L.LightningDataModule):
         num_samples: for ``synthetic``: ``{"train": N, "val": N, "test": N}``.
         seed: fixes the training order and augmentation per epoch (:mod:`handpose.data.sampler`); ``None`` takes
             torch's initial seed (the run's ``seed`` after ``seed_everything``).
+        image_cache_mb: keep a split's decoded images in memory when they all fit in this many MiB, per loader
+            process (:class:`~handpose.data.image_io.DecodedImages`); 0 reads every image from disk every time.
     """
 
     def __init__(
@@ -109,8 +115,11 @@ class HandDataModule(L.LightningDataModule):
         pin_memory: bool = False,
         eval_count: str = "annotated",
         seed: int | None = None,
+        image_cache_mb: float = 0,
     ) -> None:
         super().__init__()
+        if image_cache_mb < 0:
+            raise ValueError(f"data.image_cache_mb must be >= 0 (MiB; 0 turns the cache off), got {image_cache_mb!r}")
         if eval_count not in ("annotated", "visible"):
             raise ValueError(f"data.eval_count must be 'annotated' or 'visible', got {eval_count!r}")
         self.save_hyperparameters()
@@ -190,11 +199,14 @@ class HandDataModule(L.LightningDataModule):
             if not split or role in self.datasets:
                 continue
             records = self._main_records(split, f"data.{role}_split")
-            dataset: Dataset = HandDataset(records, self._builder(augment=role == "train"), augment=role == "train")
-            if role == "train" and hp.mix:
+            cache = int(float(hp.image_cache_mb) * 2**20)
+            train = role == "train"
+            dataset: Dataset = HandDataset(records, self._builder(augment=train), augment=train, image_cache_bytes=cache)
+            if train and hp.mix:
                 parts = [dataset]
                 for i, extra in enumerate(hp.mix):
-                    parts.append(HandDataset(self._mix_records(extra, i), self._builder(augment=True), augment=True))
+                    parts.append(HandDataset(self._mix_records(extra, i), self._builder(augment=True), augment=True,
+                                             image_cache_bytes=cache))  # fmt: skip
                 dataset = ConcatDataset(parts)
             self.datasets[role] = dataset
             log.info("%s: %s/%s → %d samples", role, hp.name, split, len(dataset))

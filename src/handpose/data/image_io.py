@@ -66,3 +66,39 @@ def image_problem(path: str) -> str | None:
     if image is None or image.size == 0:
         return "OpenCV cannot decode it"
     return None
+
+
+class DecodedImages:
+    """Decoded images of one dataset split kept in memory, when the whole split fits in ``budget_bytes``.
+
+    Decoding is most of what loading a small image costs (a 128 px PNG: about 0.2 ms of the 1 ms a training sample
+    takes on one CPU core), and with ``num_workers=0`` it runs inside the training step. All or nothing: the first
+    image decoded sets the estimate (its size × the number of distinct paths); a split whose estimate exceeds the
+    budget is read from disk every time, as without a cache (a partial cache on randomly ordered reads would hold
+    memory for few hits). Kept images are read-only: a pipeline that wrote into its input would raise instead of
+    changing later epochs. The budget is per process: each data-loader worker fills its own copy.
+    """
+
+    def __init__(self, paths: list[str], budget_bytes: int) -> None:
+        self.distinct = len(set(paths))
+        self.budget = int(budget_bytes)
+        self.enabled: bool | None = None if self.budget > 0 else False  # None: decided at the first read
+        self.images: dict[str, np.ndarray] = {}
+        self.nbytes = 0
+
+    def __call__(self, path: str) -> np.ndarray:
+        image = self.images.get(path)
+        if image is not None:
+            return image
+        image = load_image(path)
+        if self.enabled is None:
+            self.enabled = image.nbytes * self.distinct <= self.budget
+        if self.enabled and self.nbytes + image.nbytes <= self.budget:
+            image.flags.writeable = False
+            self.images[path] = image
+            self.nbytes += image.nbytes
+        return image
+
+    def __getstate__(self) -> dict:
+        # A copy sent to a spawned worker (or pickled with the dataset) starts empty; fork shares the parent's.
+        return {**self.__dict__, "images": {}, "nbytes": 0}

@@ -174,7 +174,8 @@ def rotation_about_principal_point(K: np.ndarray, theta: float) -> np.ndarray:
     affine and keeps the principal point fixed; with ``fx ≠ fy`` it is a rotation of the normalised coordinates.
     """
     K = np.asarray(K, dtype=np.float64)
-    if not np.allclose(K[2], [0.0, 0.0, 1.0]):
+    k20, k21, k22 = (float(v) for v in K[2])  # np.allclose's test, without its cost on every training sample
+    if not (abs(k20) <= 1e-8 and abs(k21) <= 1e-8 and abs(k22 - 1.0) <= 1e-8 + 1e-5):
         raise ValueError(f"rotation_about_principal_point: K's last row must be [0, 0, 1], got {K[2].tolist()}")
     return (K @ rotation_z(theta) @ np.linalg.inv(K))[:2]
 
