@@ -15,7 +15,9 @@ inputs, target = the annotated keypoints, for these inputs:
   exact prior, where the deformation only has to learn the annotation convention. No image feature.
 - ``prior``: the real stage-I prior with its image feature.
 
-For each input it prints the test EPE against the annotated keypoints before and after the deformation, and the EPE
+For each input it prints the test EPE against the annotated keypoints before and after the deformation, its
+orientation error against the model joints (10th/50th/90th percentile of the angle of the rotation about the wrist
+that best aligns each hand, and the EPE left once that rotation is applied), and the EPE
 an ideal correction of the convention alone would reach (the input's EPE against the model joints): the convention's
 cost is before − ideal, the deformation's gain before − after; a gain above the cost means the deformation also
 removes part of the prior's own error. It answers whether the embedded benchmark's refinement is too weak or its
@@ -71,6 +73,20 @@ def _random_turns(n: int, degrees: float, seed: int) -> torch.Tensor:
 def _epe(a: torch.Tensor, b: torch.Tensor) -> float:
     """The benchmark's EPE (mean over joints of each joint's mean error, every joint counted), mm."""
     return float(epe_mean(joint_errors(a, b)))
+
+
+def orientation_errors(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per hand, the angle (degrees) of the rotation about the root that best turns ``x`` onto ``y`` (Kabsch, proper
+    rotations; both ``(N, 21, 3)`` root-relative), and the EPE (mm) of ``x`` after that turn: how much of an error is
+    orientation."""
+    x, y = x.double() - x[:, :1].double(), y.double() - y[:, :1].double()
+    u, _, vh = torch.linalg.svd(y.mT @ x)  # Σ y xᵀ = U S Vᵀ → R = U diag(1, 1, det) Vᵀ maps x onto y
+    fix = torch.ones(len(x), 3, dtype=x.dtype)
+    fix[:, -1] = torch.sign(torch.linalg.det(u @ vh))
+    rot = u @ torch.diag_embed(fix) @ vh
+    cos = ((rot.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
+    turned = x @ rot.mT
+    return torch.rad2deg(torch.arccos(cos)), torch.linalg.vector_norm(turned - y, dim=-1).mean(-1)
 
 
 def fit(cfg, train: dict, test: dict, epochs: int, lr: float, use_features: bool, seed: int = 0) -> float:
@@ -139,11 +155,17 @@ def main(argv: list[str] | None = None) -> dict:
         te = parts["test"]
         before, ideal = _epe(te["x"], te["y"]), _epe(te["x"], te["m"])
         after = fit(cfg, parts["train"], te, args.epochs, args.lr, use_features=name == "prior")
+        angles, turned = orientation_errors(te["x"], te["m"])
+        q = [float(v) for v in torch.quantile(angles, torch.tensor([0.1, 0.5, 0.9], dtype=angles.dtype))]
         rows.append({"input": name, "input_vs_model_joints": ideal, "before": before, "after": after,
-                     "convention_cost": before - ideal, "gain": before - after})  # fmt: skip
+                     "convention_cost": before - ideal, "gain": before - after,
+                     # its orientation error against the model joints, and its EPE there once that is turned away
+                     "orientation_deg_p10_p50_p90": q, "orientation_over_90deg": float((angles > 90).double().mean()),
+                     "turned_vs_model_joints": float(turned.mean())})  # fmt: skip
         print(f"{name:>12}: input vs model joints {ideal:6.2f} mm | vs annotated: before {before:6.2f}, "
               f"after the deformation {after:6.2f} | convention's cost {before - ideal:5.2f}, "
-              f"gain {before - after:5.2f}", flush=True)  # fmt: skip
+              f"gain {before - after:5.2f} | orientation error p10/p50/p90 {q[0]:.1f}/{q[1]:.1f}/{q[2]:.1f} deg, "
+              f"turned onto the model joints {float(turned.mean()):.2f} mm", flush=True)  # fmt: skip
     result = {"run": str(args.run), "epochs": args.epochs, "lr": args.lr, "deformation": str(cfg.model.deformation),
               "label_gap_test_mm": _epe(parts["test"]["y"], parts["test"]["m"]), "rows": rows}  # fmt: skip
     if args.out:

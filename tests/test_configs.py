@@ -38,6 +38,16 @@ def test_default_config_resolves_paths_from_the_checkout(tmp_path):
     assert cfg.stage.prior.module.headline_protocol == "root_relative"
 
 
+def test_cpu_long_budget_changes_only_stage_one_epochs(tmp_path):
+    default = OmegaConf.to_container(compose_train([], output_dir=str(tmp_path)), resolve=True)
+    long = OmegaConf.to_container(compose_train(["budget=cpu_long"], output_dir=str(tmp_path)), resolve=True)
+    assert default["stage"]["prior"]["trainer"]["max_epochs"] == 10
+    assert long["stage"]["prior"]["trainer"]["max_epochs"] == 30
+    long["stage"]["prior"]["trainer"]["max_epochs"] = 10
+    long.pop("task_name"), default.pop("task_name")  # the run folder's name says the budget
+    assert long == default
+
+
 def test_unknown_key_is_a_composition_error(tmp_path):
     with pytest.raises(ConfigCompositionException, match="not_a_key"):
         compose_train(["data.not_a_key=1"])
