@@ -39,13 +39,13 @@ def test_default_config_resolves_paths_from_the_checkout(tmp_path):
 
 
 def test_cpu_long_budget_changes_only_stage_one_epochs(tmp_path):
-    default = OmegaConf.to_container(compose_train([], output_dir=str(tmp_path)), resolve=True)
-    long = OmegaConf.to_container(compose_train(["budget=cpu_long"], output_dir=str(tmp_path)), resolve=True)
-    assert default["stage"]["prior"]["trainer"]["max_epochs"] == 10
-    assert long["stage"]["prior"]["trainer"]["max_epochs"] == 30
-    long["stage"]["prior"]["trainer"]["max_epochs"] = 10
-    long.pop("task_name"), default.pop("task_name")  # the run folder's name says the budget
-    assert long == default
+    default, long = (compose_train(o, output_dir=str(tmp_path)) for o in ([], ["budget=cpu_long"]))
+    assert default.stage.prior.trainer.max_epochs == 10 and long.stage.prior.trainer.max_epochs == 30
+    assert long.stage.direct.trainer.max_epochs == 30  # the direct-regression control follows stage I's budget
+    assert [long.stage[s].trainer.max_epochs for s in ("generator", "adversarial")] == [4, 4]
+    raw_default, raw_long = (OmegaConf.to_container(c, resolve=False) for c in (default, long))
+    raw_long["stage"]["prior"]["trainer"]["max_epochs"] = 10
+    assert raw_long == raw_default
 
 
 def test_unknown_key_is_a_composition_error(tmp_path):

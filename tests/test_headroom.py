@@ -43,8 +43,8 @@ def test_headroom_rows_on_a_smoke_run(tmp_path, cache_dir):
     assert 5.0 < turned["input_vs_model_joints"] < 0.52 * 120.0
     # the orientation analysis finds exactly the turn that was applied, and turning it back leaves no error
     assert all(abs(a - 30.0) < 1e-3 for a in turned["orientation_deg_p10_p50_p90"])
-    assert turned["orientation_over_90deg"] == 0.0 and turned["turned_vs_model_joints"] < 1e-6
-    assert max(exact["orientation_deg_p10_p50_p90"]) < 1e-3 and exact["turned_vs_model_joints"] < 1e-6
+    assert turned["orientation_over_90deg"] == 0.0 and turned["turned_vs_model_joints"] < 1e-4  # mm (float32 turn)
+    assert max(exact["orientation_deg_p10_p50_p90"]) < 1e-3 and exact["turned_vs_model_joints"] < 1e-4
     # the prior pass is the run's own stage I on the same un-augmented test split
     summary = json.loads((out / "summary.json").read_text())
     assert math.isclose(prior["before"], summary["stages"][0]["test_epe"], rel_tol=1e-3)
