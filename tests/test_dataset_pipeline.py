@@ -152,9 +152,9 @@ def test_decoded_image_cache_gives_the_same_samples_and_reads_each_file_once(fix
 def test_decoded_image_cache_stays_off_when_the_split_does_not_fit(fixture_roots, tmp_path):
     from handpose.data.datamodule import HandDataModule
 
-    records_mb = 1e-3  # far below one 640 x 480 image
+    budget_mb = 1e-3  # far below one 640 x 480 image
     dm = HandDataModule(name="stb", root=fixture_roots["stb"], val_split=None, test_split=None, num_workers=0,
-                        image_cache_mb=records_mb)  # fmt: skip
+                        image_cache_mb=budget_mb)  # fmt: skip
     dm.setup("fit")
     dm.datasets["train"][0], dm.datasets["train"][1]
     cache = dm.datasets["train"].load_image

@@ -71,11 +71,11 @@ def image_problem(path: str) -> str | None:
 class DecodedImages:
     """Decoded images of one dataset split kept in memory, when the whole split fits in ``budget_bytes``.
 
-    Decoding is most of what loading a small image costs (a 128 px PNG: about 0.2 ms of the 1 ms a training sample
-    takes on one CPU core), and with ``num_workers=0`` it runs inside the training step. All or nothing: the first
-    image decoded sets the estimate (its size × the number of distinct paths); a split whose estimate exceeds the
-    budget is read from disk every time, as without a cache (a partial cache on randomly ordered reads would hold
-    memory for few hits). Kept images are read-only: a pipeline that wrote into its input would raise instead of
+    With ``num_workers=0`` decoding runs inside the training step; for the synthetic default's 128 px PNGs it is a
+    small part of a sample (the cache took 1–5 ms off the 32–43 ms a 32-sample step waited for data on a 2-core
+    CPU), more for large images. All or nothing: the first image decoded sets the estimate (its size × the number
+    of distinct paths); a split whose estimate exceeds the budget is read from disk every time, as without a cache
+    (a partial cache on randomly ordered reads would hold memory for few hits). Kept images are read-only: a pipeline that wrote into its input would raise instead of
     changing later epochs. The budget is per process: each data-loader worker fills its own copy.
     """
 
