@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e .
 	touch $(STAMP)
 
-# Everything (tests, notebooks, MediaPipe for `make bench`): the `dev` extras on top, about 45 s more.
+# Everything (tests, notebooks, MediaPipe for `make bench`): the `dev` extras on top (26 s more from a fresh clone).
 $(DEV): $(STAMP)
 	$(PY) -m pip install --quiet -e ".[dev]"
 	touch $(DEV)

@@ -41,6 +41,7 @@ from smplx.lbs import batch_rodrigues
 from handpose.data.datamodule import HandDataset
 from handpose.losses import pose_loss
 from handpose.metrics.functional import epe_mean, joint_errors
+from handpose.metrics.protocols import proper_rotation
 from handpose.models.deformation import build_deformation
 from handpose.utils.config import register_resolvers
 
@@ -80,10 +81,7 @@ def orientation_errors(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, 
     rotations; both ``(N, 21, 3)`` root-relative), and the EPE (mm) of ``x`` after that turn: how much of an error is
     orientation."""
     x, y = x.double() - x[:, :1].double(), y.double() - y[:, :1].double()
-    u, _, vh = torch.linalg.svd(y.mT @ x)  # Σ y xᵀ = U S Vᵀ → R = U diag(1, 1, det) Vᵀ maps x onto y
-    fix = torch.ones(len(x), 3, dtype=x.dtype)
-    fix[:, -1] = torch.sign(torch.linalg.det(u @ vh))
-    rot = u @ torch.diag_embed(fix) @ vh
+    rot, _ = proper_rotation(y.mT @ x)
     cos = ((rot.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
     turned = x @ rot.mT
     return torch.rad2deg(torch.arccos(cos)), torch.linalg.vector_norm(turned - y, dim=-1).mean(-1)

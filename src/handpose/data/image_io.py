@@ -75,8 +75,9 @@ class DecodedImages:
     small part of a sample (the cache took 1–5 ms off the 32–43 ms a 32-sample step waited for data on a 2-core
     CPU), more for large images. All or nothing: the first image decoded sets the estimate (its size × the number
     of distinct paths); a split whose estimate exceeds the budget is read from disk every time, as without a cache
-    (a partial cache on randomly ordered reads would hold memory for few hits). Kept images are read-only: a pipeline that wrote into its input would raise instead of
-    changing later epochs. The budget is per process: each data-loader worker fills its own copy.
+    (a partial cache on randomly ordered reads would hold memory for few hits). Kept images are read-only: a
+    pipeline that wrote into its input would raise instead of changing later epochs. The budget is per process: each
+    data-loader worker fills its own copy.
     """
 
     def __init__(self, paths: list[str], budget_bytes: int) -> None:

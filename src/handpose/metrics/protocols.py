@@ -239,6 +239,19 @@ def _root_scale(
     return pred * scale[:, None, None], gt, has_root & has_bone
 
 
+def proper_rotation(cov: Tensor) -> tuple[Tensor, Tensor]:
+    """The proper rotation ``R`` (det = +1) that best turns ``x`` onto ``y`` given their cross-covariance
+    ``cov = Σ y xᵀ`` ``(N, D, D)`` (Kabsch; Umeyama 1991), and the singular values of ``cov`` with the last one's sign
+    flipped where ``R`` needed it (their sum is ``tr(R covᵀ)``, the numerator of Umeyama's scale)."""
+    u, s, vh = torch.linalg.svd(cov)
+    # Flip the last singular direction when U·Vᵀ is a reflection, so R is a proper rotation (det = +1).
+    sign = torch.sign(torch.linalg.det(u @ vh))
+    sign = torch.where(sign == 0, 1.0, sign)
+    fix = torch.ones_like(s)
+    fix[:, -1] = sign
+    return u @ torch.diag_embed(fix) @ vh, s * fix
+
+
 def _procrustes(pred: Tensor, gt: Tensor, valid: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Umeyama similarity fit of pred onto gt over each frame's annotated joints, proper rotations only."""
     w = valid.double().unsqueeze(-1)  # (N, J, 1)
@@ -246,16 +259,9 @@ def _procrustes(pred: Tensor, gt: Tensor, valid: Tensor) -> tuple[Tensor, Tensor
     pred_v, gt_v = torch.where(valid.unsqueeze(-1), pred, 0.0), torch.where(valid.unsqueeze(-1), gt, 0.0)
     mu_p, mu_g = pred_v.sum(dim=1, keepdim=True) / n, gt_v.sum(dim=1, keepdim=True) / n
     x, y = (pred_v - mu_p) * w, (gt_v - mu_g) * w  # unannotated rows are exactly zero
-    cov = y.transpose(1, 2) @ x / n  # (N, D, D), Σ_yx of Umeyama (1991)
-    u, s, vh = torch.linalg.svd(cov)
-    # Flip the last singular direction when U·Vᵀ is a reflection, so R is a proper rotation (det = +1).
-    sign = torch.sign(torch.linalg.det(u @ vh))
-    sign = torch.where(sign == 0, 1.0, sign)
-    fix = torch.ones_like(s)
-    fix[:, -1] = sign
-    rot = u @ torch.diag_embed(fix) @ vh
+    rot, signed = proper_rotation(y.transpose(1, 2) @ x / n)  # Σ_yx of Umeyama (1991)
     var_p = (x**2).sum(dim=(1, 2)) / n.view(-1)
-    scale = torch.where(var_p > _EPS, (s * fix).sum(dim=-1) / var_p.clamp_min(_EPS), 1.0)
+    scale = torch.where(var_p > _EPS, signed.sum(dim=-1) / var_p.clamp_min(_EPS), 1.0)
     aligned = scale[:, None, None] * (pred - mu_p) @ rot.transpose(1, 2) + mu_g
     return aligned, gt, valid.sum(dim=1) >= _MIN_PROCRUSTES_JOINTS
 
