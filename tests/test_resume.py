@@ -111,6 +111,17 @@ def _first_epoch_done(stage_dir: Path) -> bool:
         return False
 
 
+def _fit_seconds_in_checkpoints(run: Path, done: list[str]) -> dict[str, float]:
+    """Per unfinished stage with a resumable ``last.ckpt``: the fit seconds its Timer state records."""
+    out = {}
+    for stage in ("prior", "generator", "adversarial"):
+        last = run / stage / "checkpoints" / "last.ckpt"
+        if stage not in done and last.is_file():
+            state = torch.load(last, map_location="cpu", weights_only=True).get("callbacks", {})
+            out[stage] = float(state["Timer"]["time_elapsed"]["train"])
+    return out
+
+
 @pytest.mark.parametrize(
     "what, ready, same_command",
     [
@@ -125,12 +136,20 @@ def test_killed_run_resumes_bit_exact(tmp_path, cache_dir, reference, what, read
     run = tmp_path / "run"
     _kill_when(run, cache_dir, ready, what)
     done_before = [r["stage"] for r in _summary(run)["stages"]]
+    interrupted = _fit_seconds_in_checkpoints(run, done_before)
     proc = _train([*ARGS, f"hydra.run.dir={run}"] if same_command else [f"resume={run}"], cache_dir, tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
     _assert_same_run(run, reference)
     log = (run / "train.log").read_text()
     for stage in done_before:  # finished stages are not trained again
         assert f"stage {stage}: finished before the interruption" in log
+    # An interrupted stage's minutes include its fit before the kill (the Timer state its checkpoint holds).
+    rows = {r["stage"]: r for r in _summary(run)["stages"]}
+    for stage, seconds in interrupted.items():
+        assert seconds > 0
+        assert rows[stage]["minutes_before_resume"] == pytest.approx(seconds / 60.0, rel=1e-9), stage
+        assert rows[stage]["minutes"] > rows[stage]["minutes_before_resume"], stage
+    assert not any("minutes_before_resume" in r for r in _summary(reference)["stages"])
     if not same_command:
         assert list((run / ".hydra").glob("resume_*/overrides.yaml")), "the resume command is recorded beside the config"
     assert (run / ".hydra" / "config.yaml").read_text().count("resume: null") == 1, "the run's own config is kept"

@@ -166,6 +166,7 @@ def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | N
                  f" (resumed from {resume_ckpt})" if resume_ckpt else "")  # fmt: skip
         history = _set_metrics_aside(stage_dir, resume_ckpt) if resume_ckpt else None
         trainer.fit(module, datamodule=datamodule, ckpt_path=resume_ckpt)
+        before_resume = _fit_seconds_before_resume(trainer)
         if history is not None:
             _merge_metrics(history, stage_dir)
         best = best_cb.best_model_path if best_cb is not None else ""
@@ -180,7 +181,11 @@ def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | N
         else:
             chosen = best
         _finish_wandb(loggers)
-        fit_done = {"best": best, "best_val_epe": best_score, "checkpoint": chosen}
+        fit_done = {"best": best, "best_val_epe": best_score, "checkpoint": chosen,
+                    # the stage's minutes so far: this process's and the fit's before an interruption
+                    "minutes": (time.time() - started + before_resume) / 60.0,
+                    "minutes_before_resume": before_resume / 60.0}  # fmt: skip
+        started = time.time()
         if trainer.is_global_zero:
             atomic_write_json(stage_dir / FIT_DONE, fit_done)
     else:
@@ -193,6 +198,8 @@ def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | N
             if path is not None and str(path) != chosen and path.exists():
                 path.unlink()
     row: dict[str, Any] = {"stage": name, "best_val_epe": fit_done["best_val_epe"], "select": select, "checkpoint": chosen}
+    if fit_done.get("minutes_before_resume"):
+        row["minutes_before_resume"] = fit_done["minutes_before_resume"]
     if cfg.test:
         _test_trainer(cfg, name, stage_dir).test(module, datamodule=datamodule, ckpt_path=chosen or None,
                                                  weights_only=True, verbose=verbose)  # fmt: skip
@@ -200,8 +207,19 @@ def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | N
         atomic_write_json(stage_dir / "test_results.json", results)
         row.update(_test_row(results, module.headline))
     _write_eval_config(cfg, module, stage_dir, chosen)
-    row["minutes"] = (time.time() - started) / 60.0
+    # Wall minutes of the stage from its start, interruptions left out: the fit's (the part before a resume from
+    # the checkpoint's Timer state) plus its test and evaluation config in this process.
+    row["minutes"] = fit_done.get("minutes", 0.0) + (time.time() - started) / 60.0
     return row, module
+
+
+def _fit_seconds_before_resume(trainer: Any) -> float:
+    """Seconds the stage's fit had run before the interruption it was resumed from (0 for a fit in one piece):
+    Lightning's ``Timer`` keeps its elapsed training time in the checkpoint and adds it when it is restored."""
+    timer = next((cb for cb in trainer.callbacks if isinstance(cb, L.pytorch.callbacks.Timer)), None)
+    if timer is None or timer.start_time("train") is None or timer.end_time("train") is None:
+        return 0.0
+    return max(0.0, timer.time_elapsed("train") - (timer.end_time("train") - timer.start_time("train")))
 
 
 #: Written when a stage's fit has finished (its selected checkpoint, best score): a resumed run does not fit it again.
@@ -266,8 +284,11 @@ def _fit_trainer(cfg: DictConfig, name: str, module: Any, stage_dir: Path, resum
     if not verbose:
         trainer_cfg.enable_progress_bar = False
         trainer_cfg.enable_model_summary = False
+    # A Timer keeps the fit's elapsed time in the checkpoint, so a resumed stage reports all of it (trainer.max_time
+    # makes Lightning add its own, which does the same; two would clash).
+    timer = [] if trainer_cfg.get("max_time") else [L.pytorch.callbacks.Timer(verbose=False)]
     trainer = hydra.utils.instantiate(
-        trainer_cfg, callbacks=[EpochLine(name), RNGState(), *callbacks.values()], logger=loggers or False,
+        trainer_cfg, callbacks=[EpochLine(name), RNGState(), *timer, *callbacks.values()], logger=loggers or False,
         default_root_dir=str(stage_dir), plugins=[AtomicCheckpointIO()], _convert_="all",
     )  # fmt: skip
     return trainer, best_cb, loggers
