@@ -157,6 +157,7 @@ def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | N
     ckpt_dir = stage_dir / "checkpoints"
     last = ckpt_dir / "last.ckpt"
     fit_done = _read_json(stage_dir / FIT_DONE) if cfg.get("resume") else None
+    counted_from = started  # the start of this process's part not yet in fit_done["minutes"]
     if fit_done is None:
         resume_ckpt = str(last) if cfg.get("resume") and _is_training_state(last) else None
         if resume_ckpt is None and init_from:
@@ -185,7 +186,7 @@ def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | N
                     # the stage's minutes so far: this process's and the fit's before an interruption
                     "minutes": (time.time() - started + before_resume) / 60.0,
                     "minutes_before_resume": before_resume / 60.0}  # fmt: skip
-        started = time.time()
+        counted_from = time.time()
         if trainer.is_global_zero:
             atomic_write_json(stage_dir / FIT_DONE, fit_done)
     else:
@@ -209,7 +210,7 @@ def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | N
     _write_eval_config(cfg, module, stage_dir, chosen)
     # Wall minutes of the stage from its start, interruptions left out: the fit's (the part before a resume from
     # the checkpoint's Timer state) plus its test and evaluation config in this process.
-    row["minutes"] = fit_done.get("minutes", 0.0) + (time.time() - started) / 60.0
+    row["minutes"] = fit_done.get("minutes", 0.0) + (time.time() - counted_from) / 60.0
     return row, module
 
 
