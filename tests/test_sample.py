@@ -207,6 +207,52 @@ def test_color_augmentation_changes_pixels_not_geometry() -> None:
     assert diff.mean() > 5.0
 
 
+def _reference_colour(rgb: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
+    """The colour augmentation written as plain expressions (np.clip, np.mod), same draws in the same order."""
+    b, c, s, h = cfg.color_jitter
+    fb, fc, fs = (float(rng.uniform(max(0.0, 1.0 - v), 1.0 + v)) for v in (b, c, s))
+    dh = float(rng.uniform(-h, h))
+    blur, sigma = rng.random() < cfg.blur_prob, float(rng.uniform(0.5, 1.5))
+    x = np.clip(rgb.astype(np.float32) / 255.0 * fb, 0.0, 1.0)
+    x = np.clip(fc * x + (1.0 - fc) * float(cv2.cvtColor(x, cv2.COLOR_RGB2GRAY).mean()), 0.0, 1.0)
+    x = np.clip(fs * x + (1.0 - fs) * cv2.cvtColor(x, cv2.COLOR_RGB2GRAY)[..., None], 0.0, 1.0)
+    if dh != 0.0:
+        hsv = cv2.cvtColor(x, cv2.COLOR_RGB2HSV)
+        hsv[..., 0] = np.mod(hsv[..., 0] + 360.0 * dh, 360.0)
+        x = np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), 0.0, 1.0)
+    if blur:
+        x = cv2.GaussianBlur(x, (0, 0), sigmaX=sigma)
+    if cfg.noise_std > 0:
+        x = np.clip(x + rng.normal(0.0, cfg.noise_std, x.shape).astype(np.float32), 0.0, 1.0)
+    return x
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        AugmentConfig(),  # the default jitter
+        AugmentConfig(color_jitter=(0.6, 0.6, 0.6, 0.5), blur_prob=0.5, noise_std=0.05),  # every branch, full hue
+    ],
+)
+def test_color_augment_equals_the_plain_formulas_bit_for_bit(cfg: AugmentConfig) -> None:
+    """The in-place implementation changes no value: equal to the plain expressions on every seed, hue wrap included
+    (saturated primaries put hues at 0 / 120 / 240 degrees, where a shift crosses 0 and 360)."""
+    from handpose.data.sample import color_augment
+
+    gen = np.random.default_rng(0)
+    images = [gen.integers(0, 256, size=(32, 32, 3), dtype=np.uint8) for _ in range(4)]
+    primaries = np.zeros((32, 32, 3), np.uint8)
+    primaries[:, :11, 0], primaries[:, 11:22, 1], primaries[:, 22:, 2] = 255, 200, 230
+    primaries[::2, :11, 2] = 3  # hues just below 360 / just above 0
+    images.append(primaries)
+    for seed in range(200):
+        rgb = images[seed % len(images)]
+        got = color_augment(rgb, cfg, np.random.default_rng(seed))
+        want = _reference_colour(rgb, cfg, np.random.default_rng(seed))
+        assert got.dtype == np.float32 and got.shape == rgb.shape
+        np.testing.assert_array_equal(got, want, err_msg=f"seed {seed}")
+
+
 def test_normalisation_round_trip_and_warp_matches_cv2() -> None:
     img = np.random.default_rng(0).integers(0, 256, size=(H, W, 3), dtype=np.uint8)
     np.testing.assert_array_equal(denormalize_image(normalize_image(img)), img)

@@ -99,7 +99,10 @@ def rotation_z(theta: float) -> np.ndarray:
 
 
 def _to3x3(m: np.ndarray) -> np.ndarray:
-    return np.vstack([np.asarray(m, dtype=np.float64), [0.0, 0.0, 1.0]])
+    out = np.empty((3, 3))  # filled, not np.vstack'ed: this runs several times per training sample
+    out[:2] = m
+    out[2] = (0.0, 0.0, 1.0)
+    return out
 
 
 def compose_affine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -110,7 +113,7 @@ def compose_affine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def invert_affine(m: np.ndarray) -> np.ndarray:
     """Inverse of a ``(2, 3)`` affine map, ``(2, 3)`` float64."""
     m = np.asarray(m, dtype=np.float64)
-    if abs(np.linalg.det(m[:, :2])) < 1e-12:
+    if abs(m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0]) < 1e-12:  # the 2 × 2 determinant, without np.linalg's overhead
         raise ValueError(f"invert_affine: the linear part {m[:, :2].tolist()} is singular")
     return cv2.invertAffineTransform(m)
 
@@ -223,8 +226,9 @@ def normalize_image(
     rgb: np.ndarray, mean: tuple[float, ...] = IMAGENET_MEAN, std: tuple[float, ...] = IMAGENET_STD
 ) -> torch.Tensor:
     """``(H, W, 3)`` RGB (uint8, or float in [0, 1]) → ``(3, H, W)`` float32 tensor, ``(x − mean) / std``."""
-    x = rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float32)
-    x = (x - np.asarray(mean, dtype=np.float32)) / np.asarray(std, dtype=np.float32)
+    x = rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float32)  # a new array: ours
+    np.subtract(x, np.asarray(mean, dtype=np.float32), out=x)
+    np.divide(x, np.asarray(std, dtype=np.float32), out=x)
     return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))
 
 
@@ -257,20 +261,34 @@ def color_augment(rgb: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator)
     fb, fc, fs, dh = _factor(rng, b), _factor(rng, c), _factor(rng, s), float(rng.uniform(-h, h))
     blur = rng.random() < cfg.blur_prob
     sigma = float(rng.uniform(0.5, 1.5))
+    # In place on this function's own float32 copy, in the same order of float32 operations as the plain
+    # expressions (``np.clip(fc * x + (1 - fc) * m, 0, 1)``...), so the values are the same bit for bit; the hue
+    # shift is at most ±180° and wraps with one addition or subtraction, which equals np.mod's result exactly.
     x = rgb.astype(np.float32) / 255.0
-    x = np.clip(x * fb, 0.0, 1.0)
+    x *= fb
+    x.clip(0.0, 1.0, out=x)
     grey = cv2.cvtColor(x, cv2.COLOR_RGB2GRAY)
-    x = np.clip(fc * x + (1.0 - fc) * float(grey.mean()), 0.0, 1.0)
+    x *= fc
+    x += (1.0 - fc) * float(grey.mean())
+    x.clip(0.0, 1.0, out=x)
     grey = cv2.cvtColor(x, cv2.COLOR_RGB2GRAY)[..., None]
-    x = np.clip(fs * x + (1.0 - fs) * grey, 0.0, 1.0)
+    x *= fs
+    x += (1.0 - fs) * grey
+    x.clip(0.0, 1.0, out=x)
     if dh != 0.0:
         hsv = cv2.cvtColor(x, cv2.COLOR_RGB2HSV)  # float input: H in [0, 360)
-        hsv[..., 0] = np.mod(hsv[..., 0] + 360.0 * dh, 360.0)
-        x = np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), 0.0, 1.0)
+        hue = hsv[..., 0]
+        hue += 360.0 * dh
+        below, above = hue < 0.0, hue >= 360.0  # both before either wrap, as np.mod (a -1e-6 wraps to 360.0)
+        hue[below] += 360.0
+        hue[above] -= 360.0
+        x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+        x.clip(0.0, 1.0, out=x)
     if blur:
         x = cv2.GaussianBlur(x, (0, 0), sigmaX=sigma)
     if cfg.noise_std > 0:
-        x = np.clip(x + rng.normal(0.0, cfg.noise_std, x.shape).astype(np.float32), 0.0, 1.0)
+        x += rng.normal(0.0, cfg.noise_std, x.shape).astype(np.float32)
+        x.clip(0.0, 1.0, out=x)
     return x
 
 
@@ -419,29 +437,34 @@ class SampleBuilder:
         inside2d = valid2d & np.all((joints2d >= -0.5) & (joints2d < s - 0.5), axis=1)
         joints2d = np.where(valid2d[:, None], joints2d, 0.0)
 
-        f32 = torch.float32
         return {
             "image": tensor,
-            "joints2d": torch.as_tensor(joints2d, dtype=f32),
-            "joints3d": torch.as_tensor(joints3d, dtype=f32),
-            "root3d": torch.as_tensor(root3d, dtype=f32),
-            "valid2d": torch.as_tensor(valid2d.copy()),
-            "inside2d": torch.as_tensor(inside2d),
-            "valid3d": torch.as_tensor(rec.valid3d.copy()),
+            "joints2d": _f32(joints2d),
+            "joints3d": _f32(joints3d),
+            "root3d": _f32(root3d),
+            "valid2d": torch.from_numpy(valid2d.copy()),
+            "inside2d": torch.from_numpy(inside2d),
+            "valid3d": torch.from_numpy(rec.valid3d.copy()),
             # Visibility is reported, never applied to the targets: losses use every annotated joint.
-            "visible": torch.as_tensor(rec.visible_or_all.copy()),
+            "visible": torch.from_numpy(rec.visible_or_all.copy()),
             "has_visible": rec.visible is not None,
             "has3d": has3d,
             "has_root3d": has3d and bool(rec.valid3d[ROOT]),
-            "K_crop": torch.as_tensor(k_crop, dtype=f32),
+            "K_crop": _f32(k_crop),
             "has_K": rec.K is not None,
-            "M": torch.as_tensor(m, dtype=f32),
-            "M_inv": torch.as_tensor(invert_affine(m), dtype=f32),
-            "rotation": torch.as_tensor(rotation, dtype=f32),
+            "M": _f32(m),
+            "M_inv": _f32(invert_affine(m)),
+            "rotation": _f32(rotation),
             "is_left": bool(record.is_left),
-            "orig_size": torch.tensor([height, width], dtype=torch.int64),
+            "orig_size": torch.from_numpy(np.array([height, width], dtype=np.int64)),
             "image_path": str(record.image_path),
         }
+
+
+def _f32(a: np.ndarray) -> torch.Tensor:
+    """A float32 tensor of its own (``torch.from_numpy`` of a float32 copy: a third of ``torch.as_tensor``'s cost
+    for these small arrays, the same rounding)."""
+    return torch.from_numpy(np.array(a, dtype=np.float32))
 
 
 def _check_overlap(record: HandRecord, width: int, height: int, where: str) -> None:
