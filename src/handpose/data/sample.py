@@ -279,7 +279,7 @@ def color_augment(rgb: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator)
         hsv = cv2.cvtColor(x, cv2.COLOR_RGB2HSV)  # float input: H in [0, 360)
         hue = hsv[..., 0]
         hue += 360.0 * dh
-        below, above = hue < 0.0, hue >= 360.0  # both before either wrap, as np.mod (a -1e-6 wraps to 360.0)
+        below, above = hue < 0.0, hue >= 360.0  # both masks first, as np.mod: -1e-6 wraps to 360.0 and stays
         hue[below] += 360.0
         hue[above] -= 360.0
         x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
