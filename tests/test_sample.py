@@ -16,6 +16,7 @@ from handpose.data.sample import (
     AugmentConfig,
     SampleBuilder,
     apply_affine,
+    color_augment,
     compose_affine,
     crop_affine,
     denormalize_image,
@@ -237,8 +238,6 @@ def _reference_colour(rgb: np.ndarray, cfg: AugmentConfig, rng: np.random.Genera
 def test_color_augment_equals_the_plain_formulas_bit_for_bit(cfg: AugmentConfig) -> None:
     """The in-place implementation changes no value: equal to the plain expressions on every seed, hue wrap included
     (saturated primaries put hues at 0 / 120 / 240 degrees, where a shift crosses 0 and 360)."""
-    from handpose.data.sample import color_augment
-
     gen = np.random.default_rng(0)
     images = [gen.integers(0, 256, size=(32, 32, 3), dtype=np.uint8) for _ in range(4)]
     primaries = np.zeros((32, 32, 3), np.uint8)
