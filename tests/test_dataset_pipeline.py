@@ -104,6 +104,48 @@ def test_training_on_a_mix_of_datasets(fixture_roots):
     assert sample["image"].shape == (3, 128, 128) and bool(sample["has3d"])
 
 
+def test_batched_fetch_equals_one_sample_at_a_time_across_a_mix(fixture_roots):
+    """The DataLoader fetches a batch with ``__getitems__`` (pixels finished at once); its samples equal those of
+    one key at a time, for a training mix whose batch spans both datasets and for an evaluation split."""
+    import torch
+    from torch.utils.data import default_collate
+
+    from handpose.data.datamodule import HandDataModule
+    from handpose.data.sampler import SeededSamples, sample_rng
+
+    dm = HandDataModule(name="stb", root=fixture_roots["stb"], num_workers=0, batch_size=6,
+                        mix=[{"name": "rhd", "root": fixture_roots["rhd"], "reader_options": {"hands": "both"}}])  # fmt: skip
+    dm.setup("fit")
+    train = SeededSamples(dm.datasets["train"], seed=7)
+    n, n_stb = len(train), len(dm.datasets["train"].datasets[0])
+    assert n > n_stb + 1
+    keys = [(n - 1, 0), (0, 3), (n_stb, 1), (1, 0), (n_stb, 1)]  # RHD, STB, RHD, STB, a key twice
+    got = train.__getitems__(keys)
+
+    def alone(part, local, rng, index):  # SampleBuilder.__call__ on the record, as written in its documentation
+        record = part.records[local]
+        return {**part.builder(record, part.load_image(record.image_path), rng), "index": index}
+
+    parts = dm.datasets["train"].datasets
+    want = [alone(parts[int(i >= n_stb)], i - n_stb * (i >= n_stb), sample_rng(7, e, i), i) for i, e in keys]
+    val = dm.datasets["val"]
+    got_val, want_val = val.__getitems__([1, 0]), [alone(val, 1, None, 1), alone(val, 0, None, 0)]
+    for a, b in zip(got + got_val, want + want_val):
+        assert list(a) == list(b)
+        for key, value in a.items():
+            assert torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key], key
+    assert got[1]["index"] == 0 and got[0]["index"] == n - 1
+    # the loader itself goes through __getitems__ and gives the collated per-key samples
+    loader = dm.train_dataloader()
+    loader.sampler.set_epoch(2)
+    first_keys = list(iter(loader.sampler))[: loader.batch_size]
+    loader.sampler.set_epoch(2)
+    batch = next(iter(loader))
+    reference = default_collate([loader.dataset[k] for k in first_keys])
+    for key, value in reference.items():
+        assert torch.equal(value, batch[key]) if isinstance(value, torch.Tensor) else value == batch[key], key
+
+
 def _training_samples(dm, epochs=2):
     """Every training sample of ``epochs`` epochs, each with its own seeded augmentation (the training loader's)."""
     from handpose.data.sampler import sample_rng

@@ -252,6 +252,49 @@ def test_color_augment_equals_the_plain_formulas_bit_for_bit(cfg: AugmentConfig)
         np.testing.assert_array_equal(got, want, err_msg=f"seed {seed}")
 
 
+def _assert_same_samples(got: list[dict], want: list[dict]) -> None:
+    assert len(got) == len(want)
+    for k, (a, b) in enumerate(zip(got, want)):
+        assert list(a) == list(b), k
+        for key, value in a.items():
+            same = torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key]
+            assert same, f"sample {k}: {key}"
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        AugmentConfig(enabled=False),
+        AugmentConfig(),  # the default jitter
+        dataclasses.replace(STRONG, color_jitter=(0.6, 0.6, 0.6, 0.5), blur_prob=0.5, noise_std=0.05),
+    ],
+)
+def test_finishing_a_batch_gives_each_sample_as_built_alone(cfg: AugmentConfig) -> None:
+    """The training loader finishes a batch's pixels at once (``SampleBuilder.finish``); every sample of it equals
+    the one ``SampleBuilder.__call__`` builds alone from the same draws, bit for bit, whatever its neighbours
+    (left and right hands, with and without 3D, different images and colour draws)."""
+    builder = SampleBuilder(image_size=48, augment=cfg)
+    gen = np.random.default_rng(5)
+    records = [make_record(K_SQUARE if i % 3 else K_ANISO, is_left=i % 2 == 1, seed=i, with3d=i != 4) for i in range(7)]
+    images = [gen.integers(0, 256, size=(H, W, 3), dtype=np.uint8) for _ in records]
+    images[2][:, :, 1:] = 0  # saturated reds: hues near 0 / 360, where a shift wraps
+    rng = (lambda i: np.random.default_rng(100 + i)) if cfg.enabled else (lambda i: None)
+    alone = [builder(r, im, rng(i)) for i, (r, im) in enumerate(zip(records, images))]
+    together = builder.finish([builder.build(r, im, rng(i)) for i, (r, im) in enumerate(zip(records, images))])
+    _assert_same_samples(together, alone)
+    # and a batch in another order gives the same samples in that order
+    order = [3, 0, 6, 1]
+    _assert_same_samples(builder.finish([builder.build(records[i], images[i], rng(i)) for i in order]),
+                         [alone[i] for i in order])  # fmt: skip
+
+
+def test_finishing_refuses_a_batch_of_augmented_and_plain_samples() -> None:
+    rec, img = make_record(), np.zeros((H, W, 3), np.uint8)
+    aug, plain = SampleBuilder(image_size=32, augment=AugmentConfig()), SampleBuilder(image_size=32)
+    with pytest.raises(ValueError, match="mixes augmented and plain"):
+        aug.finish([aug.build(rec, img, np.random.default_rng(0)), plain.build(rec, img)])
+
+
 def test_normalisation_round_trip_and_warp_matches_cv2() -> None:
     img = np.random.default_rng(0).integers(0, 256, size=(H, W, 3), dtype=np.uint8)
     np.testing.assert_array_equal(denormalize_image(normalize_image(img)), img)

@@ -132,10 +132,13 @@ def run_pipeline(ctx: Context) -> list[dict[str, Any]]:
     tv = TorchvisionPipeline(builder)
     images = [load_image(r.image_path) for r in records[:n]]  # decoded once: both sides start from the same arrays
 
-    def builder_side() -> float:
+    batch = max(1, int(cfg.data.batch_size))
+
+    def builder_side() -> float:  # as the training loader does it: built one by one, pixels finished per batch
         t0 = time.perf_counter()
-        for i in range(n):
-            builder(records[i], images[i], sample_rng(0, 0, i))
+        for start in range(0, n, batch):
+            idx = range(start, min(n, start + batch))
+            builder.finish([builder.build(records[i], images[i], sample_rng(0, 0, i)) for i in idx])
         return (time.perf_counter() - t0) * 1e3 / n
 
     def tv_side() -> float:
@@ -170,6 +173,7 @@ def run_pipeline(ctx: Context) -> list[dict[str, Any]]:
     settings = {
         "image_size": builder.image_size,
         "samples_per_repeat": n,
+        "builder_batch": batch,
         "augment": OmegaConf.to_container(cfg.data.augment),
         "source_size": list(images[0].shape[:2]),
     }
@@ -178,6 +182,9 @@ def run_pipeline(ctx: Context) -> list[dict[str, Any]]:
         "of 255 (interpolation and colour-space details differ)",
         "one torch thread, as in a data-loader worker; image decoding (the same for both) is not timed; the builder "
         "also computes M, M_inv, K_crop and the visibility flags",
+        f"the builder side runs as the training loader does: each sample built alone, the colour augmentation and "
+        f"normalisation of its pixels applied to batches of {batch} at once (SampleBuilder.finish); torchvision's "
+        "side one sample at a time",
     ]
     return [
         figure(

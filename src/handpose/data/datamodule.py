@@ -53,17 +53,31 @@ class HandDataset(Dataset):
     def __len__(self) -> int:
         return len(self.records)
 
+    def samples(self, indices: list[int], rngs: list[np.random.Generator | None]) -> list[dict[str, Any]]:
+        """Samples ``indices``, each built with its generator (used only when this dataset augments); their pixels
+        are finished as one batch (:meth:`~handpose.data.sample.SampleBuilder.finish`), the same samples bit for
+        bit as one at a time."""
+        pending = []
+        for index, rng in zip(indices, rngs, strict=True):
+            record = self.records[index]
+            image = self.load_image(record.image_path)
+            pending.append(self.builder.build(record, image, rng if self.augment else None))
+            pending[-1].fields["index"] = index
+        return self.builder.finish(pending)
+
     def sample(self, index: int, rng: np.random.Generator | None) -> dict[str, Any]:
         """Sample ``index`` built with ``rng`` (used only when this dataset augments)."""
-        record = self.records[index]
-        image = self.load_image(record.image_path)
-        sample = self.builder(record, image, rng if self.augment else None)
-        sample["index"] = index
-        return sample
+        return self.samples([index], [rng])[0]
+
+    def _fresh_rng(self) -> np.random.Generator | None:
+        return np.random.default_rng(int(torch.randint(0, 2**62, (1,)).item())) if self.augment else None
 
     def __getitem__(self, index: int) -> dict[str, Any]:
-        rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,)).item())) if self.augment else None
-        return self.sample(index, rng)
+        return self.sample(index, self._fresh_rng())
+
+    def __getitems__(self, indices: list[int]) -> list[dict[str, Any]]:
+        """The DataLoader's batched fetch: as ``[self[i] for i in indices]``, with the pixels finished at once."""
+        return self.samples(list(indices), [self._fresh_rng() for _ in indices])
 
 
 class HandDataModule(L.LightningDataModule):

@@ -226,10 +226,18 @@ def normalize_image(
     rgb: np.ndarray, mean: tuple[float, ...] = IMAGENET_MEAN, std: tuple[float, ...] = IMAGENET_STD
 ) -> torch.Tensor:
     """``(H, W, 3)`` RGB (uint8, or float in [0, 1]) → ``(3, H, W)`` float32 tensor, ``(x − mean) / std``."""
+    return normalize_images(rgb[None], mean, std)[0]
+
+
+def normalize_images(
+    rgb: np.ndarray, mean: tuple[float, ...] = IMAGENET_MEAN, std: tuple[float, ...] = IMAGENET_STD
+) -> torch.Tensor:
+    """:func:`normalize_image` of a stack: ``(B, H, W, 3)`` → ``(B, 3, H, W)``, each image as it would be alone
+    (elementwise float32 operations)."""
     x = rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float32)  # a new array: ours
     np.subtract(x, np.asarray(mean, dtype=np.float32), out=x)
     np.divide(x, np.asarray(std, dtype=np.float32), out=x)
-    return torch.from_numpy(np.ascontiguousarray(x.transpose(2, 0, 1)))
+    return torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
 
 
 def denormalize_image(
@@ -252,43 +260,93 @@ def _factor(rng: np.random.Generator, v: float) -> float:
     return float(rng.uniform(max(0.0, 1.0 - v), 1.0 + v))
 
 
+@dataclass(frozen=True)
+class ColorDraws:
+    """One sample's colour-augmentation draws (:func:`draw_color`): brightness, contrast and saturation factors,
+    the hue shift as a fraction of the circle, whether to blur and with which σ, and the additive noise (or None)."""
+
+    brightness: float
+    contrast: float
+    saturation: float
+    hue: float
+    blur: bool
+    sigma: float
+    noise: np.ndarray | None
+
+
+def draw_color(cfg: AugmentConfig, rng: np.random.Generator, shape: tuple[int, ...]) -> ColorDraws:
+    """The colour draws of one ``shape`` = ``(H, W, 3)`` crop, made in a fixed order whatever the values, so a given
+    ``rng`` state gives one outcome."""
+    b, c, s, h = cfg.color_jitter
+    fb, fc, fs, dh = _factor(rng, b), _factor(rng, c), _factor(rng, s), float(rng.uniform(-h, h))
+    blur = rng.random() < cfg.blur_prob
+    sigma = float(rng.uniform(0.5, 1.5))
+    noise = rng.normal(0.0, cfg.noise_std, shape).astype(np.float32) if cfg.noise_std > 0 else None
+    return ColorDraws(fb, fc, fs, dh, bool(blur), sigma, noise)
+
+
+def _per_image(values: list[float]) -> np.ndarray:
+    """Per-image float32 factors shaped to broadcast over ``(B, H, W, C)``; a Python float in an expression with a
+    float32 array is rounded to float32 the same way, so ``x *= f`` and ``x *= _per_image([f])`` agree bit for bit."""
+    return np.asarray(values, dtype=np.float32).reshape(-1, 1, 1, 1)
+
+
+def _cvt(x: np.ndarray, code: int) -> np.ndarray:
+    """``cv2.cvtColor`` of a ``(B, H, W, 3)`` stack as one ``(B·H, W, 3)`` image: the conversions are per pixel, so
+    each image comes out as it would alone."""
+    n, h, w = x.shape[:3]
+    out = cv2.cvtColor(x.reshape(n * h, w, x.shape[3]), code)
+    return out.reshape(n, h, w, *out.shape[2:])
+
+
 def color_augment(rgb: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
     """Brightness, contrast, saturation, hue jitter, optional blur and noise: ``(H, W, 3)`` uint8 → float32 [0, 1].
 
     The draws are made in a fixed order whatever the values, so a given ``rng`` state gives one outcome.
     """
-    b, c, s, h = cfg.color_jitter
-    fb, fc, fs, dh = _factor(rng, b), _factor(rng, c), _factor(rng, s), float(rng.uniform(-h, h))
-    blur = rng.random() < cfg.blur_prob
-    sigma = float(rng.uniform(0.5, 1.5))
+    return color_augment_images(rgb[None], [draw_color(cfg, rng, rgb.shape)])[0]
+
+
+def color_augment_images(rgb: np.ndarray, draws: list[ColorDraws]) -> np.ndarray:
+    """:func:`color_augment` of a ``(B, H, W, 3)`` uint8 stack with each image's own draws, in one vectorised pass
+    per step (float32 [0, 1] out). Each image comes out bit for bit as it would alone: the steps are elementwise
+    float32 operations with per-image factors, per-pixel colour conversions, and per-image means and blurs."""
     # In place on this function's own float32 copy, in the same order of float32 operations as the plain
     # expressions (``np.clip(fc * x + (1 - fc) * m, 0, 1)``...), so the values are the same bit for bit; the hue
     # shift is at most ±180° and wraps with one addition or subtraction, which equals np.mod's result exactly.
     x = rgb.astype(np.float32) / 255.0
-    x *= fb
+    x *= _per_image([d.brightness for d in draws])
     x.clip(0.0, 1.0, out=x)
-    grey = cv2.cvtColor(x, cv2.COLOR_RGB2GRAY)
-    x *= fc
-    x += (1.0 - fc) * float(grey.mean())
+    grey = _cvt(x, cv2.COLOR_RGB2GRAY)
+    x *= _per_image([d.contrast for d in draws])
+    x += _per_image([(1.0 - d.contrast) * float(g.mean()) for d, g in zip(draws, grey)])
     x.clip(0.0, 1.0, out=x)
-    grey = cv2.cvtColor(x, cv2.COLOR_RGB2GRAY)[..., None]
-    x *= fs
-    x += (1.0 - fs) * grey
+    grey = _cvt(x, cv2.COLOR_RGB2GRAY)[..., None]
+    x *= _per_image([d.saturation for d in draws])
+    x += _per_image([1.0 - d.saturation for d in draws]) * grey
     x.clip(0.0, 1.0, out=x)
-    if dh != 0.0:
-        hsv = cv2.cvtColor(x, cv2.COLOR_RGB2HSV)  # float input: H in [0, 360)
+    shifted = [i for i, d in enumerate(draws) if d.hue != 0.0]
+    if shifted:
+        whole = len(shifted) == len(draws)
+        part = x if whole else x[shifted]
+        hsv = _cvt(part, cv2.COLOR_RGB2HSV)  # float input: H in [0, 360)
         hue = hsv[..., 0]
-        hue += 360.0 * dh
+        hue += _per_image([360.0 * draws[i].hue for i in shifted])[..., 0]
         below, above = hue < 0.0, hue >= 360.0  # both masks first, as np.mod: -1e-6 wraps to 360.0 and stays
         hue[below] += 360.0
         hue[above] -= 360.0
-        x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
-        x.clip(0.0, 1.0, out=x)
-    if blur:
-        x = cv2.GaussianBlur(x, (0, 0), sigmaX=sigma)
-    if cfg.noise_std > 0:
-        x += rng.normal(0.0, cfg.noise_std, x.shape).astype(np.float32)
-        x.clip(0.0, 1.0, out=x)
+        part = _cvt(hsv, cv2.COLOR_HSV2RGB)
+        part.clip(0.0, 1.0, out=part)
+        if whole:
+            x = part
+        else:
+            x[shifted] = part
+    for i, d in enumerate(draws):
+        if d.blur:
+            x[i] = cv2.GaussianBlur(x[i], (0, 0), sigmaX=d.sigma)
+        if d.noise is not None:
+            x[i] += d.noise
+            x[i].clip(0.0, 1.0, out=x[i])
     return x
 
 
@@ -347,7 +405,7 @@ class SampleBuilder:
     def __call__(
         self, record: HandRecord, image: np.ndarray, rng: np.random.Generator | None = None
     ) -> dict[str, Any]:
-        """Build one sample.
+        """Build one sample: :meth:`finish` of a one-element list of :meth:`build`.
 
         Args:
             record: the hand, in original-image coordinates.
@@ -364,6 +422,13 @@ class SampleBuilder:
             ``rotation (3, 3)`` = R_z(θ); ``orig_size (2,)`` int64 ``(H, W)``; ``image_path`` str. Invalid joints are set to 0; without 3D or K
             the corresponding tensors are zeros.
         """
+        return self.finish([self.build(record, image, rng)])[0]
+
+    def build(
+        self, record: HandRecord, image: np.ndarray, rng: np.random.Generator | None = None
+    ) -> PendingSample:
+        """Everything of one sample but its pixels' colour and normalisation, which :meth:`finish` applies to a whole
+        batch at once; every random draw is made here, in the order :meth:`__call__` has always made them."""
         where = f"SampleBuilder({record.image_path!r})"
         rgb = _as_rgb(image, where)
         height, width = rgb.shape[:2]
@@ -418,9 +483,8 @@ class SampleBuilder:
             borderValue=(0, 0, 0),
         )
 
-        # 6. Colour augmentation on the crop, then normalisation.
-        pixels = color_augment(crop, aug, rng) if aug else crop
-        tensor = normalize_image(pixels, self.mean, self.std)
+        # 6. Colour augmentation on the crop (drawn now, applied with the batch's in finish()), then normalisation.
+        draws = draw_color(aug, rng, crop.shape) if aug else None
 
         # 5./7. 3D targets and crop intrinsics.
         rotation = rotation_z(theta)
@@ -437,8 +501,7 @@ class SampleBuilder:
         inside2d = valid2d & np.all((joints2d >= -0.5) & (joints2d < s - 0.5), axis=1)
         joints2d = np.where(valid2d[:, None], joints2d, 0.0)
 
-        return {
-            "image": tensor,
+        fields = {
             "joints2d": _f32(joints2d),
             "joints3d": _f32(joints3d),
             "root3d": _f32(root3d),
@@ -459,6 +522,32 @@ class SampleBuilder:
             "orig_size": torch.from_numpy(np.array([height, width], dtype=np.int64)),
             "image_path": str(record.image_path),
         }
+        return PendingSample(crop, draws, fields)
+
+    def finish(self, pending: list[PendingSample]) -> list[dict[str, Any]]:
+        """The samples of :meth:`build` results with their ``image``: the crops' colour augmentation and
+        normalisation in one vectorised pass over the stack (:func:`color_augment_images`,
+        :func:`normalize_images`), each sample bit for bit as :meth:`__call__` builds it alone."""
+        if not pending:
+            return []
+        crops = np.stack([p.crop for p in pending])
+        draws = [p.draws for p in pending]
+        if all(d is not None for d in draws):
+            crops = color_augment_images(crops, draws)  # type: ignore[arg-type]
+        elif any(d is not None for d in draws):
+            raise ValueError("SampleBuilder.finish: a batch mixes augmented and plain samples; finish them apart")
+        images = normalize_images(crops, self.mean, self.std)
+        return [{"image": image, **p.fields} for image, p in zip(images, pending)]
+
+
+@dataclass
+class PendingSample:
+    """A sample from :meth:`SampleBuilder.build`: its ``(S, S, 3)`` uint8 crop, its colour draws (None without
+    augmentation) and every other field of the sample."""
+
+    crop: np.ndarray
+    draws: ColorDraws | None
+    fields: dict[str, Any]
 
 
 def _f32(a: np.ndarray) -> torch.Tensor:

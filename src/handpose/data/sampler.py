@@ -66,14 +66,35 @@ class SeededSamples(Dataset):
     def __len__(self) -> int:
         return len(self.dataset)  # type: ignore[arg-type]
 
-    def __getitem__(self, key: tuple[int, int] | int) -> dict[str, Any]:
-        index, epoch = key if isinstance(key, (tuple, list)) else (int(key), 0)
-        rng = sample_rng(self.seed, epoch, index)
+    def _locate(self, index: int) -> tuple[Dataset, int]:
+        """The dataset that holds ``index`` (a part of a ``ConcatDataset``) and the index inside it."""
         part, local = self.dataset, index
         if isinstance(part, ConcatDataset):
             k = bisect.bisect_right(part.cumulative_sizes, index)
             local = index - (part.cumulative_sizes[k - 1] if k else 0)
             part = part.datasets[k]
-        sample = part.sample(local, rng)  # type: ignore[attr-defined]
-        sample["index"] = index
-        return sample
+        return part, local
+
+    def __getitem__(self, key: tuple[int, int] | int) -> dict[str, Any]:
+        return self.__getitems__([key])[0]
+
+    def __getitems__(self, keys: list[tuple[int, int] | int]) -> list[dict[str, Any]]:
+        """The DataLoader's batched fetch: each part's samples built together (their pixels finished as one batch),
+        the same samples bit for bit as one key at a time."""
+        groups: dict[int, tuple[Dataset, list[int], list[int], list[np.random.Generator]]] = {}
+        indices = []
+        for position, key in enumerate(keys):
+            index, epoch = key if isinstance(key, (tuple, list)) else (int(key), 0)
+            part, local = self._locate(int(index))
+            group = groups.setdefault(id(part), (part, [], [], []))
+            group[1].append(position)
+            group[2].append(local)
+            group[3].append(sample_rng(self.seed, epoch, index))
+            indices.append(int(index))
+        out: list[dict[str, Any]] = [{} for _ in keys]
+        for part, positions, locals_, rngs in groups.values():
+            for position, sample in zip(positions, part.samples(locals_, rngs)):  # type: ignore[attr-defined]
+                out[position] = sample
+        for sample, index in zip(out, indices):
+            sample["index"] = index
+        return out
