@@ -193,3 +193,39 @@ def test_freeze_prior_keeps_the_prior_bit_identical_through_a_fit(tmp_path, free
         assert prior_ids <= optimised
         assert not torch.equal(prior_output(), before)
         assert not all(torch.equal(buffers[k], v) for k, v in stage.prior.named_buffers() if k in bn_stats)
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_the_stages_adam_gives_the_per_parameter_loops_values(channels_last):
+    """The stages build Adam with its multi-tensor update (``handpose.stages.base.adam``) for speed on the CPU; its
+    steps equal the default per-parameter loop's bit for bit, for both parameter groups of stage II (the deformation
+    at its own rate), with weight decay, for channels-last encoder weights, and for the critic's optimiser."""
+    stage = AdversarialStage(**SMALL, deformation_lr=3e-3, weight_decay=1e-4,
+                             critic_options={"hidden": 32, "kcs_hidden": 32, "feature_hidden": 32})  # fmt: skip
+    if channels_last:
+        stage.prior = stage.prior.to(memory_format=torch.channels_last)
+    twin = copy.deepcopy(stage)
+    mine = [stage._generator_optimizer(), stage._critic_optimizer()]
+    assert all(opt.defaults["foreach"] is True for opt in mine)
+    loops = []
+    for opt, params in zip(mine, (twin.generator_parameters(), list(twin.critic.parameters()))):
+        groups = [{**{k: v for k, v in g.items() if k != "params"}, "foreach": False} for g in opt.param_groups]
+        if len(groups) == 2:  # stage II's two groups: the prior's parameters first, then the deformation's
+            n = len(opt.param_groups[0]["params"])
+            groups[0]["params"], groups[1]["params"] = params[:n], params[n:]
+        else:
+            groups[0]["params"] = params
+        loops.append(torch.optim.Adam(groups))
+    for step in range(3):
+        batch = _batch(seed=step)
+        for module, opts in ((stage, mine), (twin, loops)):
+            for opt in opts:
+                opt.zero_grad()
+            pred = module(batch["image"])
+            score = module.critic(pred.joints3d, pred.prior.features.detach())
+            loss = (pred.joints3d - batch["joints3d"]).square().mean() + score.mean()
+            loss.backward()
+            for opt in opts:
+                opt.step()
+    for (name, a), b in zip(stage.named_parameters(), twin.parameters()):
+        assert torch.equal(a, b), name

@@ -171,8 +171,7 @@ class PlainLoop:
         self.adversarial = isinstance(module, AdversarialStage)
         gen = module._generator_optimizer()
         if self.adversarial:
-            hp = module.hparams
-            crit = torch.optim.Adam(module.critic.parameters(), lr=hp.critic_lr, betas=tuple(hp.critic_betas))
+            crit = module._critic_optimizer()
             self.optimizers: tuple[torch.optim.Optimizer, ...] = (gen, crit)
         else:
             self.optimizers = (gen,)

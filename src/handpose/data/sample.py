@@ -483,7 +483,8 @@ class SampleBuilder:
             borderValue=(0, 0, 0),
         )
 
-        # 6. Colour augmentation on the crop (drawn now, applied with the batch's in finish()), then normalisation.
+        # 6. Colour augmentation of the crop: drawn here, applied with the rest of the batch in finish(), as is the
+        #    normalisation.
         draws = draw_color(aug, rng, crop.shape) if aug else None
 
         # 5./7. 3D targets and crop intrinsics.

@@ -20,7 +20,7 @@ from torch import Tensor
 
 from handpose.losses import supervised_losses, wasserstein_critic_loss, wasserstein_generator_loss
 from handpose.models.critic import build_critic
-from handpose.stages.base import Prediction
+from handpose.stages.base import Prediction, adam
 from handpose.stages.generator import GeneratorStage
 
 log = logging.getLogger(__name__)
@@ -84,9 +84,12 @@ class AdversarialStage(GeneratorStage):
         """The longest current run of non-finite losses over both optimisers."""
         return max(self.bad_steps_by_optimizer.values())
 
+    def _critic_optimizer(self) -> torch.optim.Optimizer:
+        return adam(self.critic.parameters(), lr=self.hparams.critic_lr, betas=tuple(self.hparams.critic_betas))
+
     def configure_optimizers(self) -> Any:
         gen = self._generator_optimizer()
-        crit = torch.optim.Adam(self.critic.parameters(), lr=self.hparams.critic_lr, betas=tuple(self.hparams.critic_betas))
+        crit = self._critic_optimizer()
         # The order is part of the checkpoint format (states are restored by position): never change it.
         # A budget in steps gives each optimiser a cosine over its own steps: 1 generator + n_critic critic per batch.
         scheds = self._cosine_schedulers([gen, crit], steps_per_batch=[1, self.hparams.n_critic])

@@ -26,6 +26,14 @@ from handpose.models.prior import PriorNet, PriorOutput
 log = logging.getLogger(__name__)
 
 
+def adam(params: Any, **kwargs: Any) -> torch.optim.Adam:
+    """``torch.optim.Adam`` with its multi-tensor (``foreach``) update, which PyTorch picks by itself only for CUDA
+    tensors: on the CPU one call for all tensors instead of one per parameter, the same values as the per-parameter
+    loop (tested). Not the ``fused`` update: in torch 2.14 on the CPU it gives wrong steps when a gradient's memory
+    layout differs from its parameter's (channels-last convolution weights)."""
+    return torch.optim.Adam(params, foreach=True, **kwargs)
+
+
 @dataclass
 class Prediction:
     """A stage's output: final ``joints3d`` (B, 21, 3) mm root-relative and ``joints2d`` (B, 21, 2) crop px, plus the
@@ -308,7 +316,7 @@ class HandPoseStage(L.LightningModule):
 
     def _generator_optimizer(self) -> torch.optim.Optimizer:
         hp = self.hparams
-        return torch.optim.Adam(self.generator_parameters(), lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
+        return adam(self.generator_parameters(), lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
 
     #: How the cosine schedule steps: ``"epoch"`` (over ``max_epochs``) or ``"step"`` (over the optimiser steps of a
     #: budget in steps, ``trainer.max_steps``); set by :meth:`_cosine_schedulers`.

@@ -9,7 +9,7 @@ from torch import Tensor
 
 from handpose.models.deformation import build_deformation
 from handpose.models.prior import weak_perspective
-from handpose.stages.base import EvalMetrics, HandPoseStage, Prediction
+from handpose.stages.base import EvalMetrics, HandPoseStage, Prediction, adam
 
 
 class GeneratorStage(HandPoseStage):
@@ -90,7 +90,7 @@ class GeneratorStage(HandPoseStage):
         prior = super().generator_parameters()
         groups = [{"params": prior}] if prior else []
         groups.append({"params": list(self.deform.parameters()), "lr": hp.deformation_lr or hp.lr})
-        return torch.optim.Adam(groups, lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
+        return adam(groups, lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
 
     # Report the prior next to the refinement, so each run shows what the deformation adds.
     def _evaluate_batch(self, metric: EvalMetrics, batch: dict[str, Tensor], pred: Prediction) -> None:
