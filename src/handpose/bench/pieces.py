@@ -14,6 +14,9 @@ and the renderer's rasteriser vs a whole synthetic sample.
   update (forward of the generator + supervised and adversarial loss + backward + step), in the plain loop.
 * ``pieces.render``: ``render_mesh`` alone vs a complete synthetic sample (pose, background, raster, shading, noise)
   at the configured render size, one process.
+* ``pieces.adam.<stage>``: the optimiser step(s) of one training batch with the stage's Adam as it builds it (the
+  multi-tensor ``foreach`` update, :func:`~handpose.stages.base.adam`) vs the same optimisers with PyTorch's CPU
+  default, the per-parameter loop; same parameters, gradients and state (the values are the same, a test checks).
 """
 
 from __future__ import annotations
@@ -454,9 +457,61 @@ def run_render(ctx: Context) -> list[dict[str, Any]]:
     ]
 
 
+# ----------------------------------------------------------------------------------------------------------------
+# Adam: multi-tensor vs per-parameter update
+# ----------------------------------------------------------------------------------------------------------------
+
+
+def _with_foreach(opt: torch.optim.Optimizer, foreach: bool) -> torch.optim.Optimizer:
+    """A copy of ``opt`` on the same parameters with its state, ``foreach`` set as given."""
+    twin = type(opt)([dict(g) for g in opt.param_groups])
+    twin.load_state_dict(opt.state_dict())
+    for group in twin.param_groups:
+        group["foreach"] = foreach
+    return twin
+
+
+def run_adam(ctx: Context, stage: str) -> list[dict[str, Any]]:
+    cfg = common.ctx_config(ctx)
+    batches = common.training_batches(ctx, cfg, 1)
+    with common.quiet():
+        module = common.build_stage(cfg, stage)
+    loop = common.PlainLoop(module, common.precision_of(cfg, stage))
+    loop.step(batches[0])  # gradients and optimiser state, as after a first step
+    steps = [int(module.hparams.n_critic) if i else 1 for i in range(len(loop.optimizers))]  # stage III: n_critic
+    sides = {name: [_with_foreach(o, foreach) for o in loop.optimizers] for name, foreach in
+             (("foreach", True), ("loop", False))}  # fmt: skip
+
+    def stepper(opts: list[torch.optim.Optimizer]) -> Any:
+        return lambda: [o.step() for o, n in zip(opts, steps) for _ in range(n)]
+
+    repeats, warmup = ctx.pick(3, 15), ctx.pick(1, 3)
+    with torch.no_grad():
+        times = interleave_calls({name: stepper(opts) for name, opts in sides.items()}, repeats, warmup)
+    settings = {"stage": stage, "optimizers": len(loop.optimizers), "steps_per_batch": steps,
+                "parameters": sum(p.numel() for o in loop.optimizers for g in o.param_groups for p in g["params"])}  # fmt: skip
+    return [
+        figure(
+            ctx,
+            f"pieces.adam.{stage}",
+            f"stage {stage}: Adam's multi-tensor (foreach) update vs the per-parameter loop",
+            timed_side("foreach=True (the stages' optimisers)", times["foreach"], "ms/batch"),
+            timed_side("foreach=False (PyTorch's CPU default)", times["loop"], "ms/batch"),
+            repeats,
+            "optimiser time per training batch, foreach / per-parameter loop",
+            "lower",
+            settings=settings,
+            warmup=warmup,
+            unit_id=f"pieces.adam.{stage}",
+        )
+    ]
+
+
 UNITS = [
     Unit("pieces.gcn", run_gcn, "dense GCN vs torch_geometric GCNConv"),
     Unit("pieces.hand_model", run_hand_model, "HandModel vs smplx.MANO"),
     Unit("pieces.critic_vs_generator", run_critic_vs_generator, "stage III critic update vs generator update"),
     Unit("pieces.render", run_render, "renderer: rasteriser vs complete sample"),
+    *[Unit(f"pieces.adam.{s}", lambda ctx, s=s: run_adam(ctx, s), f"stage {s}: Adam foreach vs per-parameter loop")
+      for s in common.STAGES],  # fmt: skip
 ]
