@@ -22,6 +22,11 @@ covers ``[i − 0.5, i + 0.5)``, an image of width W spans ``[−0.5, W − 0.5)
 
 Rotation sign: ``R_z(θ) = [[cos θ, −sin θ, 0], [sin θ, cos θ, 0], [0, 0, 1]]``; with the image y axis pointing
 down, a positive θ turns the picture clockwise on screen.
+
+Batches: ``SampleBuilder.build`` makes everything of a sample but its final pixels (every random draw included) and
+``SampleBuilder.finish`` applies the colour augmentation and the normalisation to a list of them at once, one
+vectorised pass per step over the stacked crops; each sample comes out bit for bit as ``SampleBuilder.__call__``
+(a batch of one) builds it alone. The data loaders fetch through it (``__getitems__``).
 """
 
 from __future__ import annotations
