@@ -36,3 +36,15 @@ def random_batch(size: int = 4, image_size: int = 64, seed: int = 0) -> dict:
         "has3d": torch.ones(size, dtype=torch.bool),
         "M_inv": torch.tensor([[1.0, 0, 0], [0, 1.0, 0]]).expand(size, 2, 3).clone(),
     }
+
+
+def assert_same_samples(got: list[dict], want: list[dict]) -> None:
+    """Sample dicts equal key for key, in the same key order: tensors ``torch.equal`` (bit for bit), the rest ``==``."""
+    import torch
+
+    assert len(got) == len(want)
+    for k, (a, b) in enumerate(zip(got, want)):
+        assert list(a) == list(b), k
+        for key, value in a.items():
+            same = torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key]
+            assert same, f"sample {k}: {key}"

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from tests.helpers import compose_train
+from tests.helpers import assert_same_samples, compose_train
 
 def _smoke(name: str, root: str, out: Path, extra: list[str] = ()) -> dict:
     from handpose.train import run
@@ -107,7 +107,6 @@ def test_training_on_a_mix_of_datasets(fixture_roots):
 def test_batched_fetch_equals_one_sample_at_a_time_across_a_mix(fixture_roots):
     """The DataLoader fetches a batch with ``__getitems__`` (pixels finished at once); its samples equal those of
     one key at a time, for a training mix whose batch spans both datasets and for an evaluation split."""
-    import torch
     from torch.utils.data import default_collate
 
     from handpose.data.datamodule import HandDataModule
@@ -130,10 +129,7 @@ def test_batched_fetch_equals_one_sample_at_a_time_across_a_mix(fixture_roots):
     want = [alone(parts[int(i >= n_stb)], i - n_stb * (i >= n_stb), sample_rng(7, e, i), i) for i, e in keys]
     val = dm.datasets["val"]
     got_val, want_val = val.__getitems__([1, 0]), [alone(val, 1, None, 1), alone(val, 0, None, 0)]
-    for a, b in zip(got + got_val, want + want_val):
-        assert list(a) == list(b)
-        for key, value in a.items():
-            assert torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key], key
+    assert_same_samples(got + got_val, want + want_val)
     assert got[1]["index"] == 0 and got[0]["index"] == n - 1
     # the loader itself goes through __getitems__ and gives the collated per-key samples
     loader = dm.train_dataloader()
@@ -141,9 +137,7 @@ def test_batched_fetch_equals_one_sample_at_a_time_across_a_mix(fixture_roots):
     first_keys = list(iter(loader.sampler))[: loader.batch_size]
     loader.sampler.set_epoch(2)
     batch = next(iter(loader))
-    reference = default_collate([loader.dataset[k] for k in first_keys])
-    for key, value in reference.items():
-        assert torch.equal(value, batch[key]) if isinstance(value, torch.Tensor) else value == batch[key], key
+    assert_same_samples([batch], [default_collate([loader.dataset[k] for k in first_keys])])
 
 
 def _training_samples(dm, epochs=2):

@@ -28,6 +28,7 @@ from handpose.data.sample import (
     rotation_about_principal_point,
     to_original_image,
 )
+from tests.helpers import assert_same_samples
 
 H, W = 240, 320
 K_SQUARE = np.array([[500.0, 0.0, 150.0], [0.0, 500.0, 110.0], [0.0, 0.0, 1.0]])  # cx, cy off-centre
@@ -252,15 +253,6 @@ def test_color_augment_equals_the_plain_formulas_bit_for_bit(cfg: AugmentConfig)
         np.testing.assert_array_equal(got, want, err_msg=f"seed {seed}")
 
 
-def _assert_same_samples(got: list[dict], want: list[dict]) -> None:
-    assert len(got) == len(want)
-    for k, (a, b) in enumerate(zip(got, want)):
-        assert list(a) == list(b), k
-        for key, value in a.items():
-            same = torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key]
-            assert same, f"sample {k}: {key}"
-
-
 @pytest.mark.parametrize(
     "cfg",
     [
@@ -281,10 +273,10 @@ def test_finishing_a_batch_gives_each_sample_as_built_alone(cfg: AugmentConfig) 
     rng = (lambda i: np.random.default_rng(100 + i)) if cfg.enabled else (lambda i: None)
     alone = [builder(r, im, rng(i)) for i, (r, im) in enumerate(zip(records, images))]
     together = builder.finish([builder.build(r, im, rng(i)) for i, (r, im) in enumerate(zip(records, images))])
-    _assert_same_samples(together, alone)
+    assert_same_samples(together, alone)
     # and a batch in another order gives the same samples in that order
     order = [3, 0, 6, 1]
-    _assert_same_samples(builder.finish([builder.build(records[i], images[i], rng(i)) for i in order]),
+    assert_same_samples(builder.finish([builder.build(records[i], images[i], rng(i)) for i in order]),
                          [alone[i] for i in order])  # fmt: skip
 
 
