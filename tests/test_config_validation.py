@@ -188,7 +188,7 @@ def test_unknown_keys_of_a_target_list_the_allowed_keys_and_the_closest(tmp_path
 
 def test_nested_targets_are_validated_as_their_own_target(tmp_path):
     profiler = "{_target_:lightning.pytorch.profilers.SimpleProfiler,extend:false}"
-    message = _problems([f"+trainer.profiler={profiler}"], tmp_path)
+    message = _problems([f"trainer.profiler={profiler}"], tmp_path)
     assert "trainer.profiler.extend=False: unknown key" in message and "did you mean 'extended'?" in message
     early = "{_target_:lightning.pytorch.callbacks.EarlyStopping,monitor:val/epe,patience:x}"
     message = _problems([f"+callbacks.early={early}"], tmp_path)

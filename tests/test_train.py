@@ -56,6 +56,19 @@ def test_init_from_copies_stage_weights(tmp_path, cache_dir):
         torch.testing.assert_close(value, saved["state_dict"][key], msg=key)
 
 
+def test_a_named_profiler_writes_its_reports_into_the_stage_folder(tmp_path, cache_dir):
+    from handpose.train import run
+
+    run(compose_train(["+experiment=smoke", "stages=[prior]", "stage.prior.max_batches=2", "logger=none", "trainer.profiler=simple"],
+                      output_dir=str(tmp_path), cache_dir=cache_dir))  # fmt: skip
+    fit, test = (tmp_path / "prior" / f"{action}-profile.txt" for action in ("fit", "test"))
+    assert fit.is_file() and test.is_file()
+    report = fit.read_text()
+    for action in ("run_training_batch", "SingleDeviceStrategy.backward", "train_dataloader_next", "PriorStage.optimizer_step"):
+        assert action in report, action
+    assert "test_step" in test.read_text()
+
+
 @pytest.mark.slow
 def test_command_line_smoke(tmp_path, cache_dir):
     env = {**os.environ, "HANDPOSE_CACHE": cache_dir, "WANDB_MODE": "disabled"}

@@ -10,4 +10,7 @@ max_epochs: 10
 log_every_n_steps: 10
 num_sanity_val_steps: 0
 deterministic: false
+# trainer.profiler=simple (or advanced, pytorch): where a stage's time goes, hook by hook (training_step, backward,
+# optimizer_step, the loader's train_dataloader_next...), written to RUN/<stage>/fit-profile.txt and test-profile.txt.
+profiler: null
 enable_model_summary: true

@@ -288,6 +288,8 @@ def _fit_trainer(cfg: DictConfig, name: str, module: Any, stage_dir: Path, resum
     # A Timer keeps the fit's elapsed time in the checkpoint, so a resumed stage reports all of it (trainer.max_time
     # makes Lightning add its own, which does the same; two would clash).
     timer = [] if trainer_cfg.get("max_time") else [L.pytorch.callbacks.Timer(verbose=False)]
+    if profiler := _profile_into(trainer_cfg, stage_dir):
+        log.info("stage %s: %s profiler, reports in %s", name, profiler, stage_dir / "{fit,test}-profile.txt")
     trainer = hydra.utils.instantiate(
         trainer_cfg, callbacks=[EpochLine(name), RNGState(), *timer, *callbacks.values()], logger=loggers or False,
         default_root_dir=str(stage_dir), plugins=[AtomicCheckpointIO()], _convert_="all",
@@ -383,12 +385,30 @@ def _stage_trainer_cfg(cfg: DictConfig, name: str) -> DictConfig:
     return OmegaConf.merge(OmegaConf.to_container(cfg.trainer), cfg.stage[name].get("trainer") or {})
 
 
+_PROFILERS = {"simple": "SimpleProfiler", "advanced": "AdvancedProfiler", "pytorch": "PyTorchProfiler"}
+
+
+def _profile_into(trainer_cfg: DictConfig, stage_dir: Path) -> str | None:
+    """``trainer.profiler=simple`` (or ``advanced``, ``pytorch``): Lightning's profiler of that name, its report
+    written into the stage folder (``<stage>/fit-profile.txt``, ``<stage>/test-profile.txt``: the time of every
+    hook, ``training_step``, ``backward``, ``optimizer_step`` and the loader's ``train_dataloader_next`` among them)
+    instead of to the log, which the entry point keeps quiet. A profiler given as a ``_target_`` is left as it is.
+    Returns the profiler's name when one was set up here."""
+    name = trainer_cfg.get("profiler")
+    if not (isinstance(name, str) and name in _PROFILERS):
+        return None
+    trainer_cfg.profiler = {"_target_": f"lightning.pytorch.profilers.{_PROFILERS[name]}", "dirpath": str(stage_dir),
+                            "filename": "profile"}  # fmt: skip
+    return name
+
+
 def _test_trainer(cfg: DictConfig, name: str, stage_dir: Path) -> Any:
     """A trainer for testing only (no loggers, no callbacks) with the stage's device and precision settings."""
     trainer_cfg = _stage_trainer_cfg(cfg, name)
     if not cfg.get("verbose"):
         trainer_cfg.enable_progress_bar = False
         trainer_cfg.enable_model_summary = False
+    _profile_into(trainer_cfg, stage_dir)
     return hydra.utils.instantiate(trainer_cfg, logger=False, callbacks=[], default_root_dir=str(stage_dir), _convert_="all")
 
 
