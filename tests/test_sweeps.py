@@ -131,7 +131,8 @@ def test_report_rebuilds_paper_tables_from_known_numbers(tmp_path):
         run.mkdir(parents=True)
         stages = [{"stage": "prior", "test_epe": 60.0 + seed, "test_auc": 0.1, "protocol": "root_relative"},
                   {"stage": "generator", "test_epe": epe, "test_auc": 0.2, "protocol": "root_relative"}]  # fmt: skip
-        write_summary(run, {"status": "completed", "overrides": [f"+experiment={row}", f"seed={seed}"], "seed": seed,
+        profiled = ["trainer.profiler=simple"] if seed == 3 else []  # measuring where the time goes: still the row
+        write_summary(run, {"status": "completed", "overrides": [f"+experiment={row}", f"seed={seed}", *profiled], "seed": seed,
                             "data": "synthetic", "stages": stages, "mean_pose_baseline_test_epe": 70.0})  # fmt: skip
     variant = tmp_path / "multirun" / "8"  # a variant of a row (a method override) is not the row
     variant.mkdir()

@@ -28,7 +28,7 @@ BUDGET_EXPERIMENTS = {"smoke": "smoke", "paper_resnet50": "paper"}
 #: Override prefixes that leave a run in its table row (where and how big it runs, not what it does).
 NOT_A_VARIANT = ("experiment=", "seed=", "budget=", "paths.", "hydra.", "data.root=", "data.mix=", "data.num_workers=",
                  "test_data.", "hand_model.path=", "trainer.devices=", "trainer.accelerator=", "trainer.num_nodes=",
-                 "logger", "callbacks")  # fmt: skip
+                 "trainer.profiler=", "logger", "callbacks")  # fmt: skip
 #: Stage names in the paper's order and how the tables print them.
 STAGE_LABELS = {"direct": "direct regression (control)", "prior": "I (prior)", "generator": "II (generator)",
                 "adversarial": "III (critic)"}  # fmt: skip
