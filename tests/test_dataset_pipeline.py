@@ -163,14 +163,8 @@ def test_decoded_image_cache_gives_the_same_samples_and_reads_each_file_once(fix
     plain.setup("fit"), cached.setup("fit")
     reference = _training_samples(plain)
     got = _training_samples(cached)
-    assert len(got) == len(reference) > 0
-    for a, b in zip(reference, got):
-        assert set(a) == set(b)
-        for key, value in a.items():
-            if isinstance(value, torch.Tensor):
-                assert torch.equal(value, b[key]), key
-            else:
-                assert value == b[key], key
+    assert len(reference) > 0
+    assert_same_samples(got, reference)
     cache = cached.datasets["train"].load_image
     paths = {r.image_path for r in cached.datasets["train"].records}
     assert cache.enabled and set(cache.images) == paths
