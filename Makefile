@@ -30,10 +30,10 @@ smoke: $(STAMP)
 
 ## the whole test suite (what CI runs)
 test: $(DEV)
-	WANDB_MODE=disabled $(PY) -m pytest -q $(ARGS)
+	WANDB_MODE=disabled $(PY) -m pytest -q -n auto --dist loadgroup $(ARGS)
 
 test-fast: $(DEV)
-	WANDB_MODE=disabled $(PY) -m pytest -q -m "not slow" $(ARGS)
+	WANDB_MODE=disabled $(PY) -m pytest -q -n auto --dist loadgroup -m "not slow" $(ARGS)
 
 bench: $(DEV)
 	$(PY) -m handpose.bench $(ARGS)

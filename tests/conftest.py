@@ -1,4 +1,6 @@
-"""Test-wide settings: no network logging, a private render cache, one thread per op (the CI machine has 2 cores)."""
+"""Test-wide settings: no network logging, a private render cache, and under pytest-xdist (``make test`` runs
+``-n auto``) the usable cores shared out among the workers, so the workers' compute threads do not oversubscribe them.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +9,35 @@ import os
 import pytest
 
 os.environ.setdefault("WANDB_MODE", "disabled")
+
+
+def _worker_threads() -> int | None:
+    """Torch threads for one xdist worker (its tests' subprocesses inherit them through ``OMP_NUM_THREADS``)."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+    if workers < 2:
+        return None
+    from handpose.utils.hardware import usable_cores
+
+    return max(1, usable_cores() // workers)
+
+
+_THREADS = _worker_threads()
+if _THREADS is not None:
+    for _name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(_name, str(_THREADS))
+    import torch
+
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under ``--dist loadgroup``, keep the tests of a module that share a module-scoped fixture (a trained run, an
+    exported model) on one worker, so the fixture is built once rather than once per worker."""
+    for item in items:
+        defs = getattr(item, "_fixtureinfo", None)
+        scopes = {d.scope for ds in (defs.name2fixturedefs.values() if defs else ()) for d in ds}
+        if "module" in scopes or "class" in scopes:
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
 
 
 @pytest.fixture(scope="session")
