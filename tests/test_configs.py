@@ -132,3 +132,49 @@ def test_stage_table_markdown_known_answer():
         "| generator | 38.00 | 38.43 | 0.500 | 40.38 | 15.50 | 2.6 |",
         "| mean pose | - | 75.18 | - | - | - | - |",
     ]
+
+
+def test_synthetic_gpu_budget_changes_only_size_and_device(tmp_path):
+    """budget=synthetic_gpu: the embedded benchmark (embedded hand model, synthetic data, the same method settings)
+    with more and larger renders, larger crops, more epochs and one GPU; nothing else moves."""
+    default, gpu = (compose_train(o, output_dir=str(tmp_path)) for o in ([], ["budget=synthetic_gpu"]))
+    assert gpu.hand_model.source == "embedded" and gpu.data.name == "synthetic" and gpu.model.backbone == "resnet18"
+    assert gpu.trainer.accelerator == "gpu" and gpu.trainer.devices == 1
+    assert [gpu.stage[s].trainer.max_epochs for s in ("prior", "generator", "adversarial", "direct")] == [50, 20, 10, 50]
+    assert gpu.data.reader_options.image_size == 256 and gpu.data.image_size == 128
+    assert gpu.data.reader_options.labels == "annotated" and gpu.data.scale_factor == default.data.scale_factor
+    raw_default, raw_gpu = (OmegaConf.to_container(c, resolve=False) for c in (default, gpu))
+    for raw in (raw_default, raw_gpu):
+        raw["trainer"].pop("accelerator")
+        raw["data"]["reader_options"].pop("image_size")
+        for key in ("num_samples", "image_size", "batch_size", "eval_batch_size", "num_workers"):
+            raw["data"].pop(key)
+        for s in ("prior", "generator", "adversarial"):
+            raw["stage"][s]["trainer"].pop("max_epochs")
+    assert raw_gpu == raw_default
+
+
+def test_a_gpu_run_without_cuda_stops_before_anything_is_built(tmp_path, monkeypatch):
+    import torch
+
+    import handpose.train as train
+    from handpose.errors import ConfigError
+    from handpose.utils.config import check_accelerator
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("run() built something before checking the accelerator")
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    monkeypatch.setattr(train.hydra.utils, "instantiate", forbidden)
+    out = tmp_path / "run"
+    cfg = compose_train(["budget=synthetic_gpu"], output_dir=str(out))
+    with pytest.raises(ConfigError, match=r"trainer.accelerator='gpu'.*no CUDA device.*trainer.accelerator=cpu"):
+        train.run(cfg)
+    assert not (out / "summary.json").exists()
+    stage_only = compose_train(["+stage.generator.trainer.accelerator=gpu"], output_dir=str(tmp_path))
+    with pytest.raises(ConfigError, match=r"stage.generator.trainer.accelerator="):
+        check_accelerator(stage_only)
+    check_accelerator(compose_train(["stages=[prior]", "+stage.generator.trainer.accelerator=gpu"], output_dir=str(tmp_path)))
+    check_accelerator(compose_train(["budget=synthetic_gpu", "trainer.accelerator=cpu"], output_dir=str(tmp_path)))
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    check_accelerator(cfg)  # a machine with CUDA passes

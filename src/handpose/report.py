@@ -4,8 +4,9 @@
   ``python -m handpose.evaluate test`` from the stage's multi-protocol results and its per-sample test predictions
   (already mapped to original-image pixels and the original camera frame).
 - :func:`main`: ``python -m handpose.report RUNS_OR_SWEEP_DIRS... [--out DIR]`` reads training runs (a multirun folder
-  expands to its jobs) and writes one table per paper table in the paper's layout, a sweep table (one row per job)
-  and ``pck.png`` (the runs' PCK curves overlaid); see :mod:`handpose.tables`.
+  expands to its jobs) and writes one table per paper table in the paper's layout, the fidelity table and its targets
+  where synthetic runs of both label conventions are present, a sweep table (one row per job) and ``pck.png`` (the
+  runs' PCK curves overlaid); see :mod:`handpose.tables`.
 """
 
 from __future__ import annotations
@@ -107,8 +108,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python -m handpose.report",
         description="Tabulate training runs: the paper's tables (rows from +experiment=tableN/<row>, mean ± std over "
-        "seeds), a sweep table (one row per job: overrides, status, every stage's test EPE/AUC) and the runs' PCK "
-        "curves, as Markdown, CSV and PNG.",
+        "seeds), the embedded benchmark's fidelity table and its targets (synthetic runs of both label conventions, "
+        "paired by seed), a sweep table (one row per job: overrides, status, every stage's test EPE/AUC) and the runs' "
+        "PCK curves, as Markdown, CSV and PNG.",
     )  # fmt: skip
     parser.add_argument("paths", nargs="+", help="run folders or multirun (sweep) folders; folders are searched for runs")
     parser.add_argument("--out", default=None, help="where the files go (default: <first path>/report)")
@@ -123,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.out) if args.out else Path(args.paths[0]) / "report"
     written = write_all(runs, out)
-    for table, _ in written["tables"]:
+    for table, _ in [*written["tables"], *written["fidelity"]]:
         print(table.markdown())
     sweep, _ = written["sweep"]
     print(sweep.markdown())

@@ -1,4 +1,5 @@
-"""Runs → tables: the paper's tables in its layout, a sweep table, and the runs' PCK curves overlaid.
+"""Runs → tables: the paper's tables in its layout, the embedded benchmark's fidelity table (both label conventions
+side by side, and its targets), a sweep table, and the runs' PCK curves overlaid.
 
 A run is a folder written by ``python -m handpose.train`` (its ``summary.json`` records the command-line overrides,
 the status, the seed and one row per stage; each stage folder has ``test_results.json``). The experiment files under
@@ -371,16 +372,180 @@ def pck_curves(runs: list[Run]) -> dict[str, tuple[list[float], list[float]]]:
     return curves
 
 
+# -- the fidelity table: the embedded benchmark's two label conventions side by side --------------------------------
+#: Label conventions of the synthetic data (``data.reader_options.labels``): the treatment and its control.
+ANNOTATED, CONTROL = "annotated", "model"
+#: Experiments that leave a run in its fidelity setting (the direct-regression control belongs beside the pipeline).
+_SAME_SETTING = {"direct_regression", *BUDGET_EXPERIMENTS}
+#: Overrides that leave a run in its fidelity setting: the convention itself and which stages run.
+_SETTING_FREE = ("data.reader_options.labels=", "stages=")
+#: The targets the embedded benchmark is held to (see docs/benchmark.md).
+FIDELITY_TARGETS = {"prior_of_mean_pose": 0.40, "gap_removed": 0.50, "spread_factor": 3.0, "final_of_mean_pose": 0.35,
+                    "final_of_direct": 0.75}  # fmt: skip
+
+
+def run_labels(run: Run) -> str | None:
+    """A synthetic run's label convention: ``summary.json``'s ``labels``, else the run's composed config
+    (``.hydra/config.yaml``, for runs written before the summary recorded it); None for other datasets."""
+    if run.dataset != "synthetic":
+        return None
+    labels = run.summary.get("labels")
+    config = run.path / ".hydra" / "config.yaml"
+    if labels is None and config.is_file():
+        import yaml
+
+        data = (yaml.safe_load(config.read_text()) or {}).get("data") or {}
+        labels = (data.get("reader_options") or {}).get("labels")
+    return None if labels is None else str(labels)
+
+
+def _setting(run: Run) -> tuple[str, tuple[str, ...], tuple[str, ...]]:
+    """What a run is apart from its seed, label convention and stages: budget, experiments, method overrides."""
+    experiments = tuple(sorted(e for e in run.experiments if e not in _SAME_SETTING))
+    variants = tuple(sorted(o for o in run.variant_overrides if not o.lstrip("+~").startswith(_SETTING_FREE)))
+    return run.budget, experiments, variants
+
+
+def _per_seed(runs: list[Run], stage: str, key: str) -> dict[int, float]:
+    """``{seed: value}`` of one stage row's ``key`` (``gain``: its prior's test EPE minus its own) over ``runs``;
+    a seed met twice keeps its first run (and says so)."""
+    out: dict[int, float] = {}
+    for run in runs:
+        row = run.rows.get(stage)
+        if row is None or run.seed is None:
+            continue
+        if key == "gain":
+            prior, own = row.get("test_epe_prior"), row.get("test_epe")
+            value = None if prior is None or own is None else prior - own
+        elif key == "procrustes":
+            value = (row.get("protocols") or {}).get("procrustes")
+        elif key == "of_mean_pose":
+            base = run.summary.get("mean_pose_baseline_test_epe")
+            value = row["test_epe"] / base if row.get("test_epe") is not None and base else None
+        else:
+            value = row.get(key)
+        if value is None:
+            continue
+        if run.seed in out:
+            log.warning("fidelity table: seed %s of stage %s appears twice; keeping the first run, not %s", run.seed, stage, run.path)
+            continue
+        out[run.seed] = float(value)
+    return out
+
+
+def _paired(a: dict[int, float], b: dict[int, float]) -> list[float]:
+    """``a[s] - b[s]`` over the seeds both have."""
+    return [a[s] - b[s] for s in sorted(set(a) & set(b))]
+
+
+def _met(ok: bool | None) -> str:
+    return "–" if ok is None else ("yes" if ok else "**no**")
+
+
+def fidelity_tables(runs: list[Run]) -> list[tuple[str, Table, Table]]:
+    """The embedded benchmark's stage table with both label conventions, and its targets, per setting.
+
+    Completed synthetic runs are grouped by setting (budget, experiments and method overrides, not the seed, the
+    label convention or which stages ran: a ``+experiment=direct_regression`` run sits beside the pipeline's runs);
+    a setting with runs of both conventions gives ``(stem, stages, targets)``. The stage table has, per convention
+    and stage, mean ± std over seeds of the test EPE, its prior's test EPE, the gain over that prior, the
+    Procrustes-aligned EPE and the EPE as a fraction of the mean-pose baseline. The targets are computed from seeds
+    run with both conventions (paired by seed): the *gap* the annotation convention opens at stage I (stage I's test
+    EPE on annotated minus on control labels), the *specific gain* of stage II's refinement (its gain over its
+    prior on annotated minus on control labels) as a fraction of the mean gap, held to ≥ 50 % and to more than 3 ×
+    its seed spread; stage III ≤ stage II; the final stage against the mean-pose baseline and against direct
+    regression on the annotated labels.
+    """
+    done = [r for r in runs if r.status == "completed" and run_labels(r) in (ANNOTATED, CONTROL)]
+    settings: dict[tuple[str, tuple[str, ...], tuple[str, ...]], list[Run]] = {}
+    for run in done:
+        settings.setdefault(_setting(run), []).append(run)
+    out = []
+    complete = {k: v for k, v in settings.items() if {run_labels(r) for r in v} == {ANNOTATED, CONTROL}}
+    for i, (setting, members) in enumerate(sorted(complete.items())):
+        budget, experiments, variants = setting
+        stem = "fidelity" + ("" if budget == "cpu" else f"_{budget}") + (f"_{i + 1}" if len(complete) > 1 else "")
+        by_labels = {lab: [r for r in members if run_labels(r) == lab] for lab in (ANNOTATED, CONTROL)}
+        what = " ".join([f"budget={budget}", *[f"+experiment={e}" for e in experiments], *variants])
+        out.append((stem, _fidelity_stages(by_labels, what), _fidelity_targets(by_labels, what)))
+    return out
+
+
+def _fidelity_stages(by_labels: dict[str, list[Run]], what: str) -> Table:
+    header = ["labels", "stage", "n", "test EPE", "EPE of its prior", "gain over its prior", "PA-EPE", "EPE / mean-pose"]
+    rows, records = [], []
+    for labels, members in by_labels.items():
+        for stage, stage_label in STAGE_LABELS.items():
+            epe = _per_seed(members, stage, "test_epe")
+            if not epe:
+                continue
+            cells = {k: Cell(list(_per_seed(members, stage, k).values()))
+                     for k in ("test_epe", "test_epe_prior", "gain", "procrustes", "of_mean_pose")}  # fmt: skip
+            rows.append([labels, stage_label, str(len(epe)),
+                         *[cells[k].text().split(" (n=")[0] for k in cells]])  # fmt: skip
+            records.append({"labels": labels, "stage": stage, "n": len(epe), "seeds": " ".join(map(str, sorted(epe))),
+                            **{f"{k}_mean": c.mean for k, c in cells.items()},
+                            **{f"{k}_std": c.std for k, c in cells.items()}})  # fmt: skip
+    caption = (f"The embedded benchmark's stages on both label conventions ({what}): test split, root-relative "
+               "EPE in mm, mean ± std over seeds; `annotated` = keypoints as a dataset annotates them, `model` = "
+               "the hand model's own joints (the control); gain = the stage's prior minus its output.")  # fmt: skip
+    return Table("Fidelity: stages", caption, header, rows, records)
+
+
+def _fidelity_targets(by_labels: dict[str, list[Run]], what: str) -> Table:
+    ann, ctl = by_labels[ANNOTATED], by_labels[CONTROL]
+    t = FIDELITY_TARGETS
+    rows, records = [], []
+
+    def add(name: str, target: str, value: Cell, shown: str, ok: bool | None) -> None:
+        rows.append([name, target, shown, _met(ok)])
+        records.append({"target": name, "goal": target, "mean": value.mean, "std": value.std, "n": value.n,
+                        "values": " ".join(f"{v:.4f}" for v in value.values), "met": ok})  # fmt: skip
+
+    prior_ratio = Cell(list(_per_seed(ctl, "prior", "of_mean_pose").values()))
+    add("stage I on the control labels / mean pose", f"≤ {t['prior_of_mean_pose']:.2f}", prior_ratio, prior_ratio.text(),
+        None if not prior_ratio.n else prior_ratio.mean <= t["prior_of_mean_pose"])
+    gap = Cell(_paired(_per_seed(ann, "prior", "test_epe"), _per_seed(ctl, "prior", "test_epe")))
+    add("gap the convention opens at stage I (mm)", "(for scale)", gap, gap.text(), None)
+    specific = Cell(_paired(_per_seed(ann, "generator", "gain"), _per_seed(ctl, "generator", "gain")))
+    fraction = specific.mean / gap.mean if specific.n and gap.n and gap.mean > 0 else math.nan
+    spread_ok = specific.n > 1 and specific.mean > t["spread_factor"] * specific.std
+    shown = (f"{specific.text()} mm = {100 * fraction:.0f} % of the gap" if not math.isnan(fraction) else specific.text())
+    if specific.n > 1:
+        shown += f"; {specific.mean / specific.std:.1f} × its spread" if specific.std > 0 else "; no spread"
+    add("stage II's refinement: gain on annotated minus on control", f"≥ {100 * t['gap_removed']:.0f} % of the gap, "
+        f"> {t['spread_factor']:.0f} × its spread", specific, shown,
+        None if math.isnan(fraction) else bool(fraction >= t["gap_removed"] and spread_ok))
+    for labels, members in by_labels.items():
+        step = Cell(_paired(_per_seed(members, "adversarial", "test_epe"), _per_seed(members, "generator", "test_epe")))
+        add(f"stage III minus stage II, {labels} labels (mm)", "≤ 0", step, step.text(), None if not step.n else step.mean <= 0)
+    final = "adversarial" if _per_seed(ann, "adversarial", "test_epe") else "generator"
+    final_ratio = Cell(list(_per_seed(ann, final, "of_mean_pose").values()))
+    add(f"final stage ({final}) on the annotated labels / mean pose", f"≤ {t['final_of_mean_pose']:.2f}", final_ratio,
+        final_ratio.text(), None if not final_ratio.n else final_ratio.mean <= t["final_of_mean_pose"])
+    fin, direct = _per_seed(ann, final, "test_epe"), _per_seed(ann, "direct", "test_epe")
+    ratio = Cell([fin[s] / direct[s] for s in sorted(set(fin) & set(direct))])
+    add("final stage / direct regression, annotated labels", f"≤ {t['final_of_direct']:.2f}", ratio, ratio.text(),
+        None if not ratio.n else ratio.mean <= t["final_of_direct"])
+    seeds = sorted(set(_per_seed(ann, "prior", "test_epe")) & set(_per_seed(ctl, "prior", "test_epe")))
+    caption = (f"The embedded benchmark's targets ({what}); differences are paired by seed (seeds with both "
+               f"conventions: {seeds}); mean ± std over seeds; – where the runs do not measure it.")  # fmt: skip
+    return Table("Fidelity: targets", caption, ["target", "goal", "measured", "met?"], rows, records)
+
+
 def write_all(runs: list[Run], out_dir: str | Path) -> dict[str, Any]:
-    """Write every paper table, the sweep table (Markdown + CSV) and ``pck.png`` into ``out_dir``."""
+    """Write every paper table, the fidelity tables (where runs of both label conventions are present), the sweep
+    table (Markdown + CSV) and ``pck.png`` into ``out_dir``."""
     from handpose.viz import plot_pck
 
     out = Path(out_dir)
-    written: dict[str, Any] = {"tables": [], "sweep": None, "pck": None}
+    written: dict[str, Any] = {"tables": [], "fidelity": [], "sweep": None, "pck": None}
     for table in paper_tables(runs):
         budget = table.records[0]["budget"] if table.records else "cpu"
         stem = f"table{table.records[0]['table']}" + ("" if budget == "cpu" else f"_{budget}")
         written["tables"].append((table, table.write(out, stem)))
+    for stem, stages, targets in fidelity_tables(runs):
+        written["fidelity"] += [(stages, stages.write(out, stem)), (targets, targets.write(out, f"{stem}_targets"))]
     sweep = sweep_table(runs)
     written["sweep"] = (sweep, sweep.write(out, "sweep"))
     curves = pck_curves(runs)

@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from handpose.runs import StageStore, command_line_overrides, is_rank_zero, read_summary, stage_key, write_summary
 from handpose.utils.io import atomic_write_json, atomic_write_text
 from handpose.errors import USER_ERROR_EXIT, ConfigError, HandposeError
-from handpose.utils.config import check_hand_model, register_resolvers
+from handpose.utils.config import check_accelerator, check_hand_model, register_resolvers
 from handpose.utils.schema import validate_train_config
 
 log = logging.getLogger("handpose.train")
@@ -70,6 +70,7 @@ def run(cfg: DictConfig) -> dict[str, Any]:
     compared from their files alone (``python -m handpose.report``).
     """
     check_hand_model(cfg)  # before anything is read or built: a MANO run without its file stops here
+    check_accelerator(cfg)  # and a GPU run on a machine without one
     validate_train_config(cfg)  # types, ranges, choices and unknown keys, each named by its dotted key
     keep = cfg.get("keep_checkpoints", "selected")
     out_dir = Path(cfg.paths.output_dir)
@@ -82,6 +83,9 @@ def run(cfg: DictConfig) -> dict[str, Any]:
         "overrides": command_line_overrides(),
         "seed": int(cfg.seed),
         "data": str(cfg.data.name),
+        # the synthetic data's label convention (annotated keypoints or the hand model's joints; None elsewhere):
+        # what the fidelity table of `python -m handpose.report` pairs runs by
+        "labels": OmegaConf.select(cfg, "data.reader_options.labels", default=None),
         "stages": [],
         "extra_tests": {},
         "mean_pose_baseline_test_epe": None,

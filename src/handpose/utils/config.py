@@ -167,4 +167,31 @@ def check_hand_model(cfg: DictConfig) -> None:
     )
 
 
+def check_accelerator(cfg: DictConfig) -> None:
+    """Stop a run whose trainer asks for a GPU on a machine without CUDA, before anything is rendered, read or built.
+
+    Checks ``trainer.accelerator`` and the per-stage ``stage.<name>.trainer.accelerator`` of the stages the run
+    trains (``budget=paper``, ``budget=synthetic_gpu`` and ``trainer=gpu`` select ``gpu``).
+
+    Raises:
+        ConfigError: naming the key, what this machine has and the two ways on (instead of Lightning's error after
+            the data have been rendered or read).
+    """
+    import torch
+
+    from handpose.errors import ConfigError
+
+    keys = {"trainer.accelerator": OmegaConf.select(cfg, "trainer.accelerator", default="cpu")}
+    for name in cfg.get("stages") or []:
+        key = f"stage.{name}.trainer.accelerator"
+        keys[key] = OmegaConf.select(cfg, key, default=None)
+    for key, value in keys.items():
+        if str(value).lower() in ("gpu", "cuda") and not torch.cuda.is_available():
+            raise ConfigError(
+                f"{key}={value!r}, but this machine has no CUDA device (torch.cuda.is_available() is False with torch "
+                f"{torch.__version__}). budget=paper, budget=synthetic_gpu and trainer=gpu train on one GPU: run them "
+                f"where there is one, or add {key}=cpu to train the same settings on the CPU (far slower)."
+            )
+
+
 register_resolvers()
