@@ -153,12 +153,12 @@ class Cell:
     def std(self) -> float:
         return float(np.std(self.values, ddof=1)) if len(self.values) > 1 else math.nan
 
-    def text(self) -> str:
+    def text(self, digits: int = 2) -> str:
         if not self.values:
             return "–"
         if self.n == 1:
-            return f"{self.mean:.2f}"
-        return f"{self.mean:.2f} ± {self.std:.2f} (n={self.n})"
+            return f"{self.mean:.{digits}f}"
+        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f} (n={self.n})"
 
 
 def _stage_value(run: Run, stage: str, data: str | None) -> tuple[float, str] | None:
@@ -482,7 +482,7 @@ def _fidelity_stages(by_labels: dict[str, list[Run]], what: str) -> Table:
             cells = {k: Cell(list(_per_seed(members, stage, k).values()))
                      for k in ("test_epe", "test_epe_prior", "gain", "procrustes", "of_mean_pose")}  # fmt: skip
             rows.append([labels, stage_label, str(len(epe)),
-                         *[cells[k].text().split(" (n=")[0] for k in cells]])  # fmt: skip
+                         *[c.text(3 if k == "of_mean_pose" else 2).split(" (n=")[0] for k, c in cells.items()]])  # fmt: skip
             records.append({"labels": labels, "stage": stage, "n": len(epe), "seeds": " ".join(map(str, sorted(epe))),
                             **{f"{k}_mean": c.mean for k, c in cells.items()},
                             **{f"{k}_std": c.std for k, c in cells.items()}})  # fmt: skip
@@ -503,7 +503,8 @@ def _fidelity_targets(by_labels: dict[str, list[Run]], what: str) -> Table:
                         "values": " ".join(f"{v:.4f}" for v in value.values), "met": ok})  # fmt: skip
 
     prior_ratio = Cell(list(_per_seed(ctl, "prior", "of_mean_pose").values()))
-    add("stage I on the control labels / mean pose", f"≤ {t['prior_of_mean_pose']:.2f}", prior_ratio, prior_ratio.text(),
+    # ratios with three digits: a value just over its goal must not print as the goal
+    add("stage I on the control labels / mean pose", f"≤ {t['prior_of_mean_pose']:.2f}", prior_ratio, prior_ratio.text(3),
         None if not prior_ratio.n else prior_ratio.mean <= t["prior_of_mean_pose"])
     gap = Cell(_paired(_per_seed(ann, "prior", "test_epe"), _per_seed(ctl, "prior", "test_epe")))
     add("gap the convention opens at stage I (mm)", "(for scale)", gap, gap.text(), None)
@@ -522,10 +523,10 @@ def _fidelity_targets(by_labels: dict[str, list[Run]], what: str) -> Table:
     final = "adversarial" if _per_seed(ann, "adversarial", "test_epe") else "generator"
     final_ratio = Cell(list(_per_seed(ann, final, "of_mean_pose").values()))
     add(f"final stage ({final}) on the annotated labels / mean pose", f"≤ {t['final_of_mean_pose']:.2f}", final_ratio,
-        final_ratio.text(), None if not final_ratio.n else final_ratio.mean <= t["final_of_mean_pose"])
+        final_ratio.text(3), None if not final_ratio.n else final_ratio.mean <= t["final_of_mean_pose"])
     fin, direct = _per_seed(ann, final, "test_epe"), _per_seed(ann, "direct", "test_epe")
     ratio = Cell([fin[s] / direct[s] for s in sorted(set(fin) & set(direct))])
-    add("final stage / direct regression, annotated labels", f"≤ {t['final_of_direct']:.2f}", ratio, ratio.text(),
+    add("final stage / direct regression, annotated labels", f"≤ {t['final_of_direct']:.2f}", ratio, ratio.text(3),
         None if not ratio.n else ratio.mean <= t["final_of_direct"])
     seeds = sorted(set(_per_seed(ann, "prior", "test_epe")) & set(_per_seed(ctl, "prior", "test_epe")))
     caption = (f"The embedded benchmark's targets ({what}); differences are paired by seed (seeds with both "
