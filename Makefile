@@ -29,11 +29,14 @@ smoke: $(STAMP)
 	$(PY) -m handpose.train +experiment=smoke $(ARGS)
 
 ## the whole test suite (what CI runs)
+# one pytest-xdist worker per usable core; tests sharing a module fixture stay on one worker (tests/conftest.py)
+PYTEST := WANDB_MODE=disabled $(PY) -m pytest -q -n auto --dist loadgroup
+
 test: $(DEV)
-	WANDB_MODE=disabled $(PY) -m pytest -q -n auto --dist loadgroup $(ARGS)
+	$(PYTEST) $(ARGS)
 
 test-fast: $(DEV)
-	WANDB_MODE=disabled $(PY) -m pytest -q -n auto --dist loadgroup -m "not slow" $(ARGS)
+	$(PYTEST) -m "not slow" $(ARGS)
 
 bench: $(DEV)
 	$(PY) -m handpose.bench $(ARGS)

@@ -153,12 +153,12 @@ class Cell:
     def std(self) -> float:
         return float(np.std(self.values, ddof=1)) if len(self.values) > 1 else math.nan
 
-    def text(self, digits: int = 2) -> str:
+    def text(self, digits: int = 2, with_n: bool = True) -> str:
         if not self.values:
             return "–"
         if self.n == 1:
             return f"{self.mean:.{digits}f}"
-        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f} (n={self.n})"
+        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}" + (f" (n={self.n})" if with_n else "")
 
 
 def _stage_value(run: Run, stage: str, data: str | None) -> tuple[float, str] | None:
@@ -456,16 +456,16 @@ def fidelity_tables(runs: list[Run]) -> list[tuple[str, Table, Table]]:
     its seed spread; stage III ≤ stage II; the final stage against the mean-pose baseline and against direct
     regression on the annotated labels.
     """
-    done = [r for r in runs if r.status == "completed" and run_labels(r) in (ANNOTATED, CONTROL)]
-    settings: dict[tuple[str, tuple[str, ...], tuple[str, ...]], list[Run]] = {}
-    for run in done:
-        settings.setdefault(_setting(run), []).append(run)
+    settings: dict[tuple[str, tuple[str, ...], tuple[str, ...]], dict[str, list[Run]]] = {}
+    for run in runs:
+        labels = run_labels(run) if run.status == "completed" else None  # (may read the run's config: once per run)
+        if labels in (ANNOTATED, CONTROL):
+            settings.setdefault(_setting(run), {ANNOTATED: [], CONTROL: []})[labels].append(run)
     out = []
-    complete = {k: v for k, v in settings.items() if {run_labels(r) for r in v} == {ANNOTATED, CONTROL}}
-    for i, (setting, members) in enumerate(sorted(complete.items())):
+    complete = {k: v for k, v in settings.items() if v[ANNOTATED] and v[CONTROL]}
+    for i, (setting, by_labels) in enumerate(sorted(complete.items(), key=lambda item: item[0])):
         budget, experiments, variants = setting
         stem = "fidelity" + ("" if budget == "cpu" else f"_{budget}") + (f"_{i + 1}" if len(complete) > 1 else "")
-        by_labels = {lab: [r for r in members if run_labels(r) == lab] for lab in (ANNOTATED, CONTROL)}
         what = " ".join([f"budget={budget}", *[f"+experiment={e}" for e in experiments], *variants])
         out.append((stem, _fidelity_stages(by_labels, what), _fidelity_targets(by_labels, what)))
     return out
@@ -482,7 +482,7 @@ def _fidelity_stages(by_labels: dict[str, list[Run]], what: str) -> Table:
             cells = {k: Cell(list(_per_seed(members, stage, k).values()))
                      for k in ("test_epe", "test_epe_prior", "gain", "procrustes", "of_mean_pose")}  # fmt: skip
             rows.append([labels, stage_label, str(len(epe)),
-                         *[c.text(3 if k == "of_mean_pose" else 2).split(" (n=")[0] for k, c in cells.items()]])  # fmt: skip
+                         *[c.text(3 if k == "of_mean_pose" else 2, with_n=False) for k, c in cells.items()]])  # fmt: skip
             records.append({"labels": labels, "stage": stage, "n": len(epe), "seeds": " ".join(map(str, sorted(epe))),
                             **{f"{k}_mean": c.mean for k, c in cells.items()},
                             **{f"{k}_std": c.std for k, c in cells.items()}})  # fmt: skip
