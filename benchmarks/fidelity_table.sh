@@ -20,6 +20,17 @@ BUDGET=${BUDGET:-synthetic_gpu}
 SEEDS=${SEEDS:-42,1,2}
 OUT=${OUT:-outputs/fidelity/$BUDGET-$(date +%Y%m%d-%H%M%S)}
 export WANDB_MODE=${WANDB_MODE:-offline}
+# Before the first job: a GPU budget on a machine without CUDA, or a MANO run without its file, stops here once
+# (instead of every job of the multiruns stopping on its own).
+"$PY" -c 'import sys
+from handpose.errors import ConfigError
+from handpose.utils.config import check_accelerator, check_hand_model, compose_run
+cfg = compose_run(sys.argv[1:])
+try:
+    check_hand_model(cfg)
+    check_accelerator(cfg)
+except ConfigError as error:
+    sys.exit(f"benchmarks/fidelity_table.sh: {error}")' "budget=$BUDGET" "$@"
 "$PY" -m handpose.train -m "budget=$BUDGET" "seed=$SEEDS" data.reader_options.labels=annotated,model \
   "hydra.sweep.dir=$OUT/pipeline" "$@"
 "$PY" -m handpose.train -m "budget=$BUDGET" +experiment=direct_regression "seed=$SEEDS" \

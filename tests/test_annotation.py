@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
 from handpose.data import read_records
@@ -87,6 +88,26 @@ def test_reader_labels_annotated_by_default_model_as_control(tmp_path):
         assert np.abs(a.joints3d - c.joints3d).max() > 1.0
     with pytest.raises(DatasetError, match="labels"):
         read_records("synthetic", str(tmp_path), "val", num_samples=1, progress=False, image_size=64, labels="skin")
+
+
+def test_both_label_sets_see_the_same_crops(tmp_path):
+    """The control differs from the default in its labels only: both crop around the annotated keypoints, so the
+    network's input images are identical (cropping around the model joints would give the control tighter crops)."""
+    from handpose.data.image_io import load_image
+    from handpose.data.sample import AugmentConfig, SampleBuilder
+
+    ann = read_records("synthetic", str(tmp_path), "val", num_samples=3, progress=False, image_size=64)
+    ctl = read_records("synthetic", str(tmp_path), "val", num_samples=3, progress=False, image_size=64, labels="model")
+    for augment in (AugmentConfig(enabled=False), AugmentConfig()):
+        builder = SampleBuilder(image_size=32, augment=augment)
+        for a, c in zip(ann, ctl):
+            np.testing.assert_array_equal(a.crop2d, a.joints2d)
+            np.testing.assert_array_equal(c.crop2d, a.joints2d)
+            image = load_image(a.image_path)
+            sa = builder(a, image, np.random.default_rng(a.meta["frame"]))
+            sc = builder(c, image, np.random.default_rng(a.meta["frame"]))
+            assert torch.equal(sa["image"], sc["image"]) and torch.equal(sa["M"], sc["M"])
+            assert (sa["joints3d"] - sc["joints3d"]).abs().max() > 1.0  # the labels still differ
 
 
 def test_fingers_curled_behind_the_palm_are_annotated_but_not_visible(generator):

@@ -28,6 +28,8 @@ KNOWN = {
     ("model", "adversarial"): [36.0, 37.0, 37.9],  # worse than stage II
 }
 ADV_PRIOR = {"annotated": [37.5, 39.9, 41.0], "model": [36.0, 37.0, 37.9]}
+# the control prior's hands with the convention applied exactly, against the annotated keypoints (handpose.oracle)
+ORACLE = [38.5, 39.0, 41.0]
 
 
 def _row(stage: str, epe: float, prior: float | None = None) -> dict:
@@ -41,6 +43,8 @@ def _write_runs(root, labels: str, extra: list[str] = (), offset: float = 0.0, r
         prior = KNOWN[(labels, "prior")][i] + offset
         stages = [_row("prior", prior), _row("generator", KNOWN[(labels, "generator")][i] + offset, prior),
                   _row("adversarial", KNOWN[(labels, "adversarial")][i] + offset, ADV_PRIOR[labels][i] + offset)]  # fmt: skip
+        if labels == "model":
+            stages[0]["convention_oracle_test_epe"] = ORACLE[i] + offset
         overrides = [f"seed={seed}", *extra] + ([] if labels == "annotated" else ["data.reader_options.labels=model"])
         run = root / f"{labels}-{seed}{'-' + '-'.join(extra) if extra else ''}"
         run.mkdir(parents=True)
@@ -62,7 +66,9 @@ def _write_runs(root, labels: str, extra: list[str] = (), offset: float = 0.0, r
 
 
 def _target(table, name: str) -> dict:
-    (rec,) = [r for r in table.records if r["target"].startswith(name)]
+    """The target named ``name`` exactly, else the one target whose name starts with it."""
+    exact = [r for r in table.records if r["target"] == name]
+    (rec,) = exact or [r for r in table.records if r["target"].startswith(name)]
     return rec
 
 
@@ -94,9 +100,20 @@ def test_fidelity_targets_from_known_numbers(tmp_path):
     assert rec["mean"] == pytest.approx(5.0) and rec["std"] == pytest.approx(1.0) and rec["met"] is None
     ctl_gains = [p - e for p, e in zip(KNOWN[("model", "prior")], KNOWN[("model", "generator")])]
     specific = [a - c for a, c in zip(gains, ctl_gains)]  # 2.9, 2.5, 3.2: 57 % of the gap, 8 x its spread
-    rec = _target(targets, "stage II's")
+    rec = _target(targets, "stage II's refinement: gain on annotated minus on control")
     assert rec["mean"] == pytest.approx(statistics.fmean(specific)) and rec["std"] == pytest.approx(statistics.stdev(specific))
     assert statistics.fmean(specific) / statistics.fmean(gap) >= 0.5 and rec["met"] is True
+    # the gap split by the oracle: what no correction removes (oracle - control), what one can (annotated - oracle)
+    lever = [o - c for o, c in zip(ORACLE, KNOWN[("model", "prior")])]
+    rec = _target(targets, "of the gap, what no correction removes")
+    assert rec["mean"] == pytest.approx(statistics.fmean(lever)) and rec["met"] is None
+    removable = [a - o for a, o in zip(KNOWN[("annotated", "prior")], ORACLE)]
+    rec = _target(targets, "of the gap, what a correction can remove")
+    assert rec["mean"] == pytest.approx(statistics.fmean(removable)) and rec["met"] is None
+    assert statistics.fmean(lever) + statistics.fmean(removable) == pytest.approx(statistics.fmean(gap))
+    rec = _target(targets, "stage II's refinement: gain on annotated minus on control, of the removable part")
+    assert rec["mean"] == pytest.approx(statistics.fmean(specific)) and rec["met"] is True
+    assert f"{100 * statistics.fmean(specific) / statistics.fmean(removable):.0f} % of the removable part" in targets.markdown()
     assert _target(targets, "stage I on the control")["met"] is False  # 0.54 of the mean pose
     assert _target(targets, "stage III minus stage II, annotated")["met"] is True
     assert _target(targets, "stage III minus stage II, model")["met"] is False
@@ -118,7 +135,7 @@ def test_specific_gain_within_its_spread_is_not_met(tmp_path):
     summary["stages"][1]["test_epe"] = summary["stages"][1]["test_epe_prior"] - 6.0
     write_summary(noisy, summary)
     ((_, _, targets),) = fidelity_tables(load_runs([tmp_path]))
-    rec = _target(targets, "stage II's")
+    rec = _target(targets, "stage II's refinement: gain on annotated minus on control")
     assert [float(v) for v in rec["values"].split()] == pytest.approx([2.9, 5.9, 3.2])
     assert rec["mean"] / 5.0 >= 0.5 and not rec["mean"] > 3 * rec["std"] and rec["met"] is False
 
@@ -186,4 +203,30 @@ def test_fidelity_script_runs_both_conventions_and_the_control(tmp_path, cache_d
     assert float(gap["mean"]) == pytest.approx(epe[("annotated", "prior")] - epe[("model", "prior")], abs=1e-6)
     ratio = next(r for t, r in rows.items() if t.startswith("final stage / direct"))
     assert float(ratio["mean"]) == pytest.approx(epe[("annotated", "adversarial")] / epe[("annotated", "direct")], abs=1e-6)
+    # the control run's stage I measured the oracle on its own test samples (its prior's EPE there is the stage's)
+    (control,) = [s["stages"][0] for s in summaries if s["labels"] == "model"]
+    assert control["convention_oracle_prior_epe"] == pytest.approx(control["test_epe"], abs=1e-3)
+    removable = next(r for t, r in rows.items() if t.startswith("of the gap, what a correction can remove"))
+    want = epe[("annotated", "prior")] - control["convention_oracle_test_epe"]
+    assert float(removable["mean"]) == pytest.approx(want, abs=1e-6)
     assert "Fidelity: targets" in proc.stdout
+
+
+def test_fidelity_script_stops_before_its_first_job_without_a_gpu(tmp_path):
+    """The GPU budget on a machine without CUDA: one message naming the key, exit status non-zero, no job started."""
+    import os
+    import subprocess
+
+    import torch
+
+    from handpose.utils.config import PROJECT_ROOT
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA device: the GPU budget would run")
+    out = tmp_path / "fidelity"
+    env = {**os.environ, "OUT": str(out), "PY": sys.executable, "WANDB_MODE": "disabled"}
+    proc = subprocess.run(["bash", str(PROJECT_ROOT / "benchmarks" / "fidelity_table.sh")], capture_output=True,
+                          text=True, env=env, timeout=300, check=False)  # fmt: skip
+    assert proc.returncode != 0
+    assert "trainer.accelerator='gpu'" in proc.stderr and "trainer.accelerator=cpu" in proc.stderr
+    assert not out.exists()

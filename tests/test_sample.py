@@ -336,6 +336,34 @@ def test_two_d_only_record() -> None:
     assert batch["joints2d"].shape == (2, 21, 2) and batch["has3d"].tolist() == [False, False]
 
 
+@pytest.mark.parametrize("is_left", [False, True], ids=["right", "left"])
+def test_crop_points_place_the_crop_instead_of_the_joints(is_left: bool) -> None:
+    """``HandRecord.crop2d`` places the crop: its box is centred with its longer side S / 2.2, the labels follow."""
+    rec = make_record(K_SQUARE, is_left=is_left, seed=12)
+    lo, hi = rec.joints2d.min(axis=0), rec.joints2d.max(axis=0)
+    wide = np.array([lo - 10.0, hi + [30.0, 5.0]], dtype=np.float32)  # a box wider than the joints', off-centre
+    own = dataclasses.replace(rec, crop2d=wide)
+    img = np.random.default_rng(0).integers(0, 256, size=(H, W, 3), dtype=np.uint8)
+    builder = SampleBuilder(image_size=128, scale_factor=2.2, augment=AugmentConfig(enabled=False))
+    s = builder(own, img)
+    corners = apply_affine(s["M"].double().numpy(), wide.astype(np.float64))  # M maps original-image pixels
+    box_lo, box_hi = corners.min(axis=0), corners.max(axis=0)
+    np.testing.assert_allclose(0.5 * (box_lo + box_hi), [63.5, 63.5], atol=1e-3)
+    assert (box_hi - box_lo).max() == pytest.approx(128 / 2.2, abs=1e-3)
+    # The labels are mapped by the same M as always; 3D is untouched by where the crop lies.
+    np.testing.assert_allclose(to_original_image(s["joints2d"], s["M_inv"]).numpy(), rec.joints2d, atol=1e-3)
+    assert torch.equal(s["joints3d"], builder(rec, img)["joints3d"])
+    # crop2d equal to the joints gives the sample without crop2d, bit for bit; augmentation draws are unchanged.
+    same = dataclasses.replace(rec, crop2d=rec.joints2d.copy())
+    for augment in (AugmentConfig(enabled=False), STRONG):
+        b = SampleBuilder(image_size=64, augment=augment)
+        assert_same_samples([b(same, img, np.random.default_rng(3))], [b(rec, img, np.random.default_rng(3))])
+    # Mirroring twice returns the crop points.
+    np.testing.assert_allclose(mirror_record(mirror_record(own, W), W).crop2d, wide, atol=1e-4)
+    with pytest.raises(ValueError, match=r"crop2d: expected shape \(N, 2\)"):
+        dataclasses.replace(rec, crop2d=np.zeros((1, 2)))
+
+
 def test_too_few_valid_joints_and_mismatched_image_raise() -> None:
     rec = make_record(seed=9)
     rec.valid2d[:] = False

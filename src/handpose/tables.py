@@ -517,6 +517,24 @@ def _fidelity_targets(by_labels: dict[str, list[Run]], what: str) -> Table:
     add("stage II's refinement: gain on annotated minus on control", f"≥ {100 * t['gap_removed']:.0f} % of the gap, "
         f"> {t['spread_factor']:.0f} × its spread", specific, shown,
         None if math.isnan(fraction) else bool(fraction >= t["gap_removed"] and spread_ok))
+    # The part of the gap a refinement can remove (handpose.oracle): stage I on annotated labels minus the control
+    # prior with the convention applied exactly; the rest is the annotated labels' longer lever arm about the root.
+    oracle = _per_seed(ctl, "prior", "convention_oracle_test_epe")
+    if oracle:
+        lever = Cell(_paired(oracle, _per_seed(ctl, "prior", "test_epe")))
+        add("of the gap, what no correction removes: the control prior with the convention applied exactly, minus "
+            "the control prior (mm)", "(for scale)", lever, lever.text(), None)
+        removable = Cell(_paired(_per_seed(ann, "prior", "test_epe"), oracle))
+        add("of the gap, what a correction can remove: stage I on annotated labels minus the control prior with the "
+            "convention applied exactly (mm)", "(for scale)", removable, removable.text(), None)
+        share = specific.mean / removable.mean if specific.n and removable.n and removable.mean > 0 else math.nan
+        if math.isnan(share):
+            shown = specific.text() + ("; nothing removable" if removable.n and removable.mean <= 0 else "")
+        else:
+            shown = f"{specific.text()} mm = {100 * share:.0f} % of the removable part"
+        add("stage II's refinement: gain on annotated minus on control, of the removable part",
+            f"≥ {100 * t['gap_removed']:.0f} %, > {t['spread_factor']:.0f} × its spread", specific, shown,
+            None if math.isnan(share) else bool(share >= t["gap_removed"] and spread_ok))
     for labels, members in by_labels.items():
         step = Cell(_paired(_per_seed(members, "adversarial", "test_epe"), _per_seed(members, "generator", "test_epe")))
         add(f"stage III minus stage II, {labels} labels (mm)", "≤ 0", step, step.text(), None if not step.n else step.mean <= 0)

@@ -29,6 +29,7 @@ from omegaconf import DictConfig, OmegaConf, open_dict
 from handpose.runs import StageStore, command_line_overrides, is_rank_zero, read_summary, stage_key, write_summary
 from handpose.utils.io import atomic_write_json, atomic_write_text
 from handpose.errors import USER_ERROR_EXIT, ConfigError, HandposeError
+from handpose.oracle import convention_oracle
 from handpose.utils.config import check_accelerator, check_hand_model, register_resolvers
 from handpose.utils.schema import validate_train_config
 
@@ -211,6 +212,8 @@ def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | N
         results = module.test_results
         atomic_write_json(stage_dir / "test_results.json", results)
         row.update(_test_row(results, module.headline))
+        if name == "prior":  # on the synthetic control labels: what an exact correction of the convention reaches
+            row.update(convention_oracle(module, datamodule) or {})
     _write_eval_config(cfg, module, stage_dir, chosen)
     # Wall minutes of the stage from its start, interruptions left out: the fit's (the part before a resume from
     # the checkpoint's Timer state) plus its test and evaluation config in this process.

@@ -32,6 +32,9 @@ class HandRecord:
         visible: ``(21,)`` bool, which joints are **visible** in the image (RHD's ``uv_vis`` flag, the synthetic
             renderer's depth test), or ``None`` where the dataset does not say. Visibility never removes an
             annotation: losses use every annotated joint; an evaluation protocol may count only visible ones.
+        crop2d: ``(N, 2)`` float32 pixels in the original image whose bounding box places the crop, or ``None``
+            (the default): the valid 2D joints place it. The synthetic data sets it so that both of its label
+            conventions see the very same crops (only the labels differ between them).
     """
 
     image_path: str
@@ -43,6 +46,7 @@ class HandRecord:
     is_left: bool
     meta: dict[str, Any] = field(default_factory=dict)
     visible: np.ndarray | None = None
+    crop2d: np.ndarray | None = None
 
     @property
     def visible_or_all(self) -> np.ndarray:
@@ -62,6 +66,11 @@ class HandRecord:
             self.visible = _as(self.visible, (NUM_JOINTS,), bool, f"{where}.visible")
         if self.K is not None:
             self.K = _as(self.K, (3, 3), np.float32, f"{where}.K")
+        if self.crop2d is not None:
+            crop = np.asarray(self.crop2d)
+            if crop.ndim != 2 or crop.shape[1] != 2 or crop.shape[0] < 2:
+                raise DatasetError(f"{where}.crop2d: expected shape (N, 2) with N >= 2 points, got {crop.shape}")
+            self.crop2d = _as(crop, crop.shape, np.float32, f"{where}.crop2d")
         self.is_left = bool(self.is_left)
 
 

@@ -7,9 +7,9 @@ Geometry, in the order it is applied to the original image (all 2×3 affine maps
 2. **Rotate** by θ: a rotation of the camera about its optical axis, ``X ← R_z(θ)·X`` in 3D and ``K·R_z(θ)·K⁻¹``
    in the image (exactly affine for a pinhole K: a rotation about the principal point, also for ``fx ≠ fy``).
    Without K (2D-only data) the image is rotated about the centre of the valid joints' bounding box.
-3. **Crop**: a square around the valid 2D joints *after* rotation, centre = centre of their bounding box (+ jitter
-   as a fraction of the side), side = max(box w, box h) × ``scale_factor`` × scale jitter, scaled to
-   ``image_size`` pixels.
+3. **Crop**: a square around the valid 2D joints (or the record's ``crop2d`` points) *after* rotation, centre =
+   centre of their bounding box (+ jitter as a fraction of the side), side = max(box w, box h) × ``scale_factor`` ×
+   scale jitter, scaled to ``image_size`` pixels.
 
 The composition ``M = A_crop ∘ Rot ∘ Mirror`` is applied once with ``cv2.warpAffine`` so each sample is
 interpolated once, and ``K_crop = A_crop · K_mirrored`` projects the (mirrored, rotated) 3D joints onto the crop
@@ -151,23 +151,29 @@ def mirror_record(record: HandRecord, image_width: int) -> HandRecord:
     ``image_width`` is the original image width in pixels. All joints are mirrored, placeholders included, so
     mirroring twice returns the record exactly. The image itself is flipped by ``mirror_image``.
     """
-    joints2d = record.joints2d.astype(np.float64)
-    joints2d[:, 0] = (image_width - 1.0) - joints2d[:, 0]
+    joints2d = _mirror_x(record.joints2d, image_width)
     joints3d = None
     if record.joints3d is not None:
         joints3d = record.joints3d * np.array([-1.0, 1.0, 1.0], dtype=np.float32)
     K = None if record.K is None else mirror_intrinsics(record.K, image_width).astype(np.float32)
     return dataclasses.replace(
         record,
-        joints2d=joints2d.astype(np.float32),
+        joints2d=joints2d,
         joints3d=joints3d,
         valid2d=record.valid2d.copy(),
         valid3d=record.valid3d.copy(),
         visible=None if record.visible is None else record.visible.copy(),
+        crop2d=None if record.crop2d is None else _mirror_x(record.crop2d, image_width),
         K=K,
         is_left=not record.is_left,
         meta=dict(record.meta),
     )
+
+
+def _mirror_x(points: np.ndarray, image_width: int) -> np.ndarray:
+    out = points.astype(np.float64)
+    out[:, 0] = (image_width - 1.0) - out[:, 0]
+    return out.astype(np.float32)
 
 
 def mirror_image(image: np.ndarray) -> np.ndarray:
@@ -469,8 +475,9 @@ class SampleBuilder:
             rot = rotation_about_principal_point(np.array([[1, 0, pivot[0]], [0, 1, pivot[1]], [0, 0, 1]]), theta)
         pts = apply_affine(rot, pts)
 
-        # 3. Square crop around the rotated valid joints.
-        lo, hi = pts[valid2d].min(axis=0), pts[valid2d].max(axis=0)
+        # 3. Square crop around the rotated valid joints (or the record's own crop points, HandRecord.crop2d).
+        box = pts[valid2d] if rec.crop2d is None else apply_affine(rot, rec.crop2d.astype(np.float64))
+        lo, hi = box.min(axis=0), box.max(axis=0)
         # A 1-px floor keeps the crop defined when the valid joints coincide.
         side = max(float((hi - lo).max()), 1.0) * self.scale_factor * scale
         center = 0.5 * (lo + hi) + shift * side

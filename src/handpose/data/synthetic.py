@@ -8,7 +8,12 @@ Labels. Two label sets are stored for every sample: the hand model's own joints 
 and the keypoints a dataset would annotate (``labels="annotated"``, the default; see
 :mod:`handpose.data.annotation`). Both are exact for every joint (``valid2d``/``valid3d`` all True); each has its
 own visibility from the renderer's depth buffer (:func:`handpose.data.render.point_visibility`: a keypoint hidden
-by the hand itself, e.g. a finger behind the palm, is annotated but not visible). Samples are rendered once and cached on disk under ``root/<fingerprint>/<split>/``; the
+by the hand itself, e.g. a finger behind the palm, is annotated but not visible). Both label sets crop around the
+annotated keypoints (``HandRecord.crop2d``), so the network sees the very same crops whichever labels it learns:
+cropping around each set's own keypoints would make the control's crops tighter (the annotated wrist lies 10 mm
+beyond the model's) and change its images as well as its labels.
+
+Samples are rendered once and cached on disk under ``root/<fingerprint>/<split>/``; the
 fingerprint covers everything that changes pixels or labels, so a cache is never silently reused for other settings.
 A split cached with fewer samples than asked for is extended (sample ``i`` does not depend on the split size).
 
@@ -606,6 +611,8 @@ def read(
                     "labels": labels,
                 },
                 visible=ann["visible" + suffix][i],
+                # Both conventions crop around the annotated keypoints: the same images, only the labels differ.
+                crop2d=ann["joints2d"][i],
             )
         )
     return records
