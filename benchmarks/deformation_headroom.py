@@ -17,10 +17,12 @@ inputs, target = the annotated keypoints, for these inputs:
 
 For each input it prints the test EPE against the annotated keypoints before and after the deformation, its
 orientation error against the model joints (10th/50th/90th percentile of the angle of the rotation about the wrist
-that best aligns each hand, and the EPE left once that rotation is applied), and the EPE
-an ideal correction of the convention alone would reach (the input's EPE against the model joints): the convention's
-cost is before − ideal, the deformation's gain before − after; a gain above the cost means the deformation also
-removes part of the prior's own error. It answers whether the embedded benchmark's refinement is too weak or its
+that best aligns each hand, and the EPE left once that rotation is applied), its EPE against the model joints, and
+the EPE an exact correction of the convention alone reaches (the convention applied to the input hand,
+:mod:`handpose.oracle`; for a turned exact hand, the annotated keypoints turned alike). The convention's cost is
+before − that, the deformation's gain before − after; a gain above the cost means the deformation also removes part
+of the input's own error. An exact correction does not reach the input's EPE against the model joints: the
+annotated keypoints lie farther from their root (the wrist crease), so the same orientation error costs more there. It answers whether the embedded benchmark's refinement is too weak or its
 prior too poor to show the paper's mechanism (He & Hu, Table 2: the deformation takes STB from 24.15 to 5.12 mm).
 """
 
@@ -43,6 +45,7 @@ from handpose.losses import pose_loss
 from handpose.metrics.functional import epe_mean, joint_errors
 from handpose.metrics.protocols import proper_rotation
 from handpose.models.deformation import build_deformation
+from handpose.oracle import annotate_hands, convention_of
 from handpose.utils.config import register_resolvers
 
 
@@ -55,13 +58,16 @@ def _labels(cfg, labels: str, split: str) -> tuple[HandDataset, torch.Tensor]:
 
 
 @torch.no_grad()
-def _prior_outputs(module, ds: HandDataset) -> tuple[torch.Tensor, torch.Tensor]:
-    feats, joints = [], []
+def _prior_outputs(module, ds: HandDataset) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]:
+    """The prior's image features and joints (float32 tensors), and its vertices and shapes (float64 arrays)."""
+    feats, joints, verts, betas = [], [], [], []
     for batch in torch.utils.data.DataLoader(ds, batch_size=100, num_workers=0):
         out = module.prior(module._image(batch))
         feats.append(out.features.float())
         joints.append(out.joints3d.float())
-    return torch.cat(feats), torch.cat(joints)
+        verts.append(out.vertices.double().numpy())
+        betas.append(out.betas.double().numpy())
+    return torch.cat(feats), torch.cat(joints), np.concatenate(verts), np.concatenate(betas)
 
 
 def _random_turns(n: int, degrees: float, seed: int) -> torch.Tensor:
@@ -135,33 +141,40 @@ def main(argv: list[str] | None = None) -> dict:
     module = instantiate(cfg.stage.prior.module, _convert_="all")
     module.load_weights_from(str(ckpt))
     module.eval()
+    convention = convention_of(OmegaConf.to_container(cfg.data.reader_options, resolve=True) or {})
     parts = {}
     for split in ("train", "test"):
         ds, annotated = _labels(cfg, "annotated", split)
         _, model = _labels(cfg, "model", split)
-        feats, prior = _prior_outputs(module, ds)
-        parts[split] = {"f": feats, "p": prior, "y": annotated, "m": model}
+        feats, prior, verts, betas = _prior_outputs(module, ds)
+        # the prior's hands with the convention applied exactly (handpose.oracle)
+        exact = torch.from_numpy(annotate_hands(prior.double().numpy(), verts, betas, convention)).float()
+        parts[split] = {"f": feats, "p": prior, "y": annotated, "m": model, "o": exact}
     rows = []
     inputs = [f"rotated {float(a):g}" for a in args.angles.split(",") if a.strip()] + ["prior"]
     for name in inputs:
         for k, part in enumerate(parts.values()):
             if name == "prior":
-                part["x"] = part["p"]
+                part["x"], part["x_exact"] = part["p"], part["o"]
             else:
                 turn = _random_turns(len(part["m"]), float(name.split()[1]), seed=k)
-                part["x"] = part["m"] @ turn.mT
+                # the convention commutes with a turn about the root: the exact correction of a turned exact hand
+                # is the annotated keypoints turned
+                part["x"], part["x_exact"] = part["m"] @ turn.mT, part["y"] @ turn.mT
         te = parts["test"]
         before, ideal = _epe(te["x"], te["y"]), _epe(te["x"], te["m"])
+        oracle = _epe(te["x_exact"], te["y"])
         after = fit(cfg, parts["train"], te, args.epochs, args.lr, use_features=name == "prior")
         angles, turned = orientation_errors(te["x"], te["m"])
         q = [float(v) for v in torch.quantile(angles, torch.tensor([0.1, 0.5, 0.9], dtype=angles.dtype))]
         rows.append({"input": name, "input_vs_model_joints": ideal, "before": before, "after": after,
-                     "convention_cost": before - ideal, "gain": before - after,
+                     "exact_convention": oracle, "convention_cost": before - oracle, "gain": before - after,
                      # its orientation error against the model joints, and its EPE there once that is turned away
                      "orientation_deg_p10_p50_p90": q, "orientation_over_90deg": float((angles > 90).double().mean()),
                      "turned_vs_model_joints": float(turned.mean())})  # fmt: skip
         print(f"{name:>12}: input vs model joints {ideal:6.2f} mm | vs annotated: before {before:6.2f}, "
-              f"after the deformation {after:6.2f} | convention's cost {before - ideal:5.2f}, "
+              f"after the deformation {after:6.2f}, with the convention applied exactly {oracle:6.2f} | "
+              f"convention's cost {before - oracle:5.2f}, "
               f"gain {before - after:5.2f} | orientation error p10/p50/p90 {q[0]:.1f}/{q[1]:.1f}/{q[2]:.1f} deg, "
               f"turned onto the model joints {float(turned.mean()):.2f} mm", flush=True)  # fmt: skip
     result = {"run": str(args.run), "epochs": args.epochs, "lr": args.lr, "deformation": str(cfg.model.deformation),

@@ -36,8 +36,12 @@ def test_headroom_rows_on_a_smoke_run(tmp_path, cache_dir):
     rows = {r["input"]: r for r in result["rows"]}
     assert list(rows) == ["rotated 0", "rotated 30", "prior"]
     exact, turned, prior = rows["rotated 0"], rows["rotated 30"], rows["prior"]
-    # θ = 0 is the model joints themselves: no error against them, the label gap against the annotated keypoints
-    assert exact["input_vs_model_joints"] < 1e-4
+    # θ = 0 is the model joints themselves: no error against them, the label gap against the annotated keypoints,
+    # and the convention applied exactly reaches the annotated keypoints
+    assert exact["input_vs_model_joints"] < 1e-4 and exact["exact_convention"] < 1e-4
+    # turned by 30°, the exact correction keeps the turn, which costs more on the annotated keypoints (longer arms)
+    assert turned["exact_convention"] > turned["input_vs_model_joints"]
+    assert math.isclose(turned["convention_cost"], turned["before"] - turned["exact_convention"])
     assert math.isclose(exact["before"], result["label_gap_test_mm"], rel_tol=1e-6)
     # a 30° turn about the wrist moves a joint at distance r by at most 2 r sin(15°) (~ 0.52 r): tens of mm
     assert 5.0 < turned["input_vs_model_joints"] < 0.52 * 120.0
@@ -48,5 +52,6 @@ def test_headroom_rows_on_a_smoke_run(tmp_path, cache_dir):
     # the prior pass is the run's own stage I on the same un-augmented test split
     summary = json.loads((out / "summary.json").read_text())
     assert math.isclose(prior["before"], summary["stages"][0]["test_epe"], rel_tol=1e-3)
+    assert math.isfinite(prior["exact_convention"])
     for r in result["rows"]:
         assert math.isfinite(r["after"]) and math.isclose(r["gain"], r["before"] - r["after"])

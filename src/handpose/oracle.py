@@ -96,10 +96,15 @@ def convention_oracle(module: Any, datamodule: Any, batch_size: int = 100) -> di
             betas.append(out.betas.double().cpu().numpy())
     finally:
         module.train(was_training)
-    fields = SyntheticConfig.__dataclass_fields__
-    config = SyntheticConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in options.items() if k in fields})
     return oracle_epes(np.concatenate(joints), np.concatenate(vertices), np.concatenate(betas), control, annotated,
-                       config.convention())  # fmt: skip
+                       convention_of(options))  # fmt: skip
+
+
+def convention_of(reader_options: dict[str, Any]) -> AnnotationConvention:
+    """The annotation convention of the synthetic data read with ``data.reader_options`` (its renderer's)."""
+    fields = SyntheticConfig.__dataclass_fields__
+    options = {k: tuple(v) if isinstance(v, list) else v for k, v in (reader_options or {}).items() if k in fields}
+    return SyntheticConfig(**options).convention()
 
 
 def oracle_epes(
