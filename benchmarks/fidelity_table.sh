@@ -3,8 +3,9 @@
 # conventions (annotated keypoints, and the hand model's own joints as the control) and the direct-regression
 # control on the annotated labels, each for every seed; then `python -m handpose.report` pairs the runs by seed and
 # writes the stage table (fidelity_<budget>.md) and the targets (fidelity_<budget>_targets.md: the gap the
-# convention opens at stage I, the share of it stage II's refinement removes against its seed spread, stage III vs
-# II, the final stage against the mean-pose baseline and against direct regression).
+# convention opens at stage I, split into the part a correction of the convention can remove and the labels' longer
+# lever arm (handpose.oracle), the share stage II's refinement removes against its seed spread, stage III vs II, the
+# final stage against the mean-pose baseline and against direct regression).
 #
 #   bash benchmarks/fidelity_table.sh                                  # budget=synthetic_gpu, seeds 42,1,2 (one GPU)
 #   BUDGET=cpu_long SEEDS=42,1 bash benchmarks/fidelity_table.sh       # the same table on a CPU budget

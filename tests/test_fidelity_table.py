@@ -54,7 +54,9 @@ def _write_runs(root, labels: str, extra: list[str] = (), offset: float = 0.0, r
             summary["labels"] = labels
         else:  # an older run: the convention only in its composed config
             (run / ".hydra").mkdir()
-            (run / ".hydra" / "config.yaml").write_text(yaml.safe_dump({"data": {"reader_options": {"labels": labels}}}))
+            (run / ".hydra" / "config.yaml").write_text(
+                yaml.safe_dump({"data": {"reader_options": {"labels": labels}}})
+            )
         write_summary(run, summary)
         if labels == "annotated":
             direct = root / f"direct-{seed}{'-' + '-'.join(extra) if extra else ''}"
@@ -92,7 +94,9 @@ def test_fidelity_targets_from_known_numbers(tmp_path):
         assert by[key]["test_epe_std"] == pytest.approx(statistics.stdev(values))
     gains = [p - e for p, e in zip(KNOWN[("annotated", "prior")], KNOWN[("annotated", "generator")])]
     assert by[("annotated", "generator")]["gain_mean"] == pytest.approx(statistics.fmean(gains))
-    assert by[("model", "prior")]["of_mean_pose_mean"] == pytest.approx(statistics.fmean(KNOWN[("model", "prior")]) / 69.0)
+    assert by[("model", "prior")]["of_mean_pose_mean"] == pytest.approx(
+        statistics.fmean(KNOWN[("model", "prior")]) / 69.0
+    )
 
     # the targets, each from its definition, paired by seed
     gap = [a - c for a, c in zip(KNOWN[("annotated", "prior")], KNOWN[("model", "prior")])]  # 4, 5, 6
@@ -101,24 +105,32 @@ def test_fidelity_targets_from_known_numbers(tmp_path):
     ctl_gains = [p - e for p, e in zip(KNOWN[("model", "prior")], KNOWN[("model", "generator")])]
     specific = [a - c for a, c in zip(gains, ctl_gains)]  # 2.9, 2.5, 3.2: 57 % of the gap, 8 x its spread
     rec = _target(targets, "stage II's refinement: gain on annotated minus on control")
-    assert rec["mean"] == pytest.approx(statistics.fmean(specific)) and rec["std"] == pytest.approx(statistics.stdev(specific))
+    assert rec["mean"] == pytest.approx(statistics.fmean(specific)) and rec["std"] == pytest.approx(
+        statistics.stdev(specific)
+    )
     assert statistics.fmean(specific) / statistics.fmean(gap) >= 0.5 and rec["met"] is True
     # the gap split by the oracle: what no correction removes (oracle - control), what one can (annotated - oracle)
     lever = [o - c for o, c in zip(ORACLE, KNOWN[("model", "prior")])]
-    rec = _target(targets, "of the gap, what no correction removes")
+    rec = _target(targets, "of the gap, the labels' longer lever arm")
     assert rec["mean"] == pytest.approx(statistics.fmean(lever)) and rec["met"] is None
     removable = [a - o for a, o in zip(KNOWN[("annotated", "prior")], ORACLE)]
-    rec = _target(targets, "of the gap, what a correction can remove")
+    rec = _target(targets, "of the gap, what a correction of the convention can remove")
     assert rec["mean"] == pytest.approx(statistics.fmean(removable)) and rec["met"] is None
     assert statistics.fmean(lever) + statistics.fmean(removable) == pytest.approx(statistics.fmean(gap))
     rec = _target(targets, "stage II's refinement: gain on annotated minus on control, of the removable part")
     assert rec["mean"] == pytest.approx(statistics.fmean(specific)) and rec["met"] is True
-    assert f"{100 * statistics.fmean(specific) / statistics.fmean(removable):.0f} % of the removable part" in targets.markdown()
+    assert (
+        f"{100 * statistics.fmean(specific) / statistics.fmean(removable):.0f} % of the removable part"
+        in targets.markdown()
+    )
     assert _target(targets, "stage I on the control")["met"] is False  # 0.54 of the mean pose
     assert _target(targets, "stage III minus stage II, annotated")["met"] is True
     assert _target(targets, "stage III minus stage II, model")["met"] is False
     rec = _target(targets, "final stage (adversarial)")
-    assert rec["mean"] == pytest.approx(statistics.fmean(KNOWN[("annotated", "adversarial")]) / 75.0) and rec["met"] is False
+    assert (
+        rec["mean"] == pytest.approx(statistics.fmean(KNOWN[("annotated", "adversarial")]) / 75.0)
+        and rec["met"] is False
+    )
     rec = _target(targets, "final stage / direct")
     ratio = [f / d for f, d in zip(KNOWN[("annotated", "adversarial")], KNOWN[("annotated", "direct")])]
     assert rec["mean"] == pytest.approx(statistics.fmean(ratio)) and rec["n"] == 3 and rec["met"] is False
@@ -202,11 +214,15 @@ def test_fidelity_script_runs_both_conventions_and_the_control(tmp_path, cache_d
     gap = next(r for t, r in rows.items() if t.startswith("gap"))
     assert float(gap["mean"]) == pytest.approx(epe[("annotated", "prior")] - epe[("model", "prior")], abs=1e-6)
     ratio = next(r for t, r in rows.items() if t.startswith("final stage / direct"))
-    assert float(ratio["mean"]) == pytest.approx(epe[("annotated", "adversarial")] / epe[("annotated", "direct")], abs=1e-6)
+    assert float(ratio["mean"]) == pytest.approx(
+        epe[("annotated", "adversarial")] / epe[("annotated", "direct")], abs=1e-6
+    )
     # the control run's stage I measured the oracle on its own test samples (its prior's EPE there is the stage's)
     (control,) = [s["stages"][0] for s in summaries if s["labels"] == "model"]
     assert control["convention_oracle_prior_epe"] == pytest.approx(control["test_epe"], abs=1e-3)
-    removable = next(r for t, r in rows.items() if t.startswith("of the gap, what a correction can remove"))
+    removable = next(
+        r for t, r in rows.items() if t.startswith("of the gap, what a correction of the convention can remove")
+    )
     want = epe[("annotated", "prior")] - control["convention_oracle_test_epe"]
     assert float(removable["mean"]) == pytest.approx(want, abs=1e-6)
     assert "Fidelity: targets" in proc.stdout

@@ -454,7 +454,10 @@ def fidelity_tables(runs: list[Run]) -> list[tuple[str, Table, Table]]:
     EPE on annotated minus on control labels), the *specific gain* of stage II's refinement (its gain over its
     prior on annotated minus on control labels) as a fraction of the mean gap, held to ≥ 50 % and to more than 3 ×
     its seed spread; stage III ≤ stage II; the final stage against the mean-pose baseline and against direct
-    regression on the annotated labels.
+    regression on the annotated labels. Where the control runs recorded the convention oracle
+    (:mod:`handpose.oracle`), the gap is split into the labels' longer lever arm (oracle − control), which no
+    correction of the convention removes, and the part one can remove (annotated − oracle), and the specific gain is
+    also held to ≥ 50 % of that removable part.
     """
     settings: dict[tuple[str, tuple[str, ...], tuple[str, ...]], dict[str, list[Run]]] = {}
     for run in runs:
@@ -522,11 +525,11 @@ def _fidelity_targets(by_labels: dict[str, list[Run]], what: str) -> Table:
     oracle = _per_seed(ctl, "prior", "convention_oracle_test_epe")
     if oracle:
         lever = Cell(_paired(oracle, _per_seed(ctl, "prior", "test_epe")))
-        add("of the gap, what no correction removes: the control prior with the convention applied exactly, minus "
+        add("of the gap, the labels' longer lever arm: the control prior with the convention applied exactly, minus "
             "the control prior (mm)", "(for scale)", lever, lever.text(), None)
         removable = Cell(_paired(_per_seed(ann, "prior", "test_epe"), oracle))
-        add("of the gap, what a correction can remove: stage I on annotated labels minus the control prior with the "
-            "convention applied exactly (mm)", "(for scale)", removable, removable.text(), None)
+        add("of the gap, what a correction of the convention can remove: stage I on annotated labels minus the "
+            "control prior with the convention applied exactly (mm)", "(for scale)", removable, removable.text(), None)
         share = specific.mean / removable.mean if specific.n and removable.n and removable.mean > 0 else math.nan
         if math.isnan(share):
             shown = specific.text() + ("; nothing removable" if removable.n and removable.mean <= 0 else "")
