@@ -187,7 +187,7 @@ def test_report_command_prints_the_fidelity_tables(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_fidelity_script_runs_both_conventions_and_the_control(tmp_path, cache_dir):
+def test_fidelity_script_runs_both_conventions_and_the_control(tmp_path, cache_dir, monkeypatch):
     """`benchmarks/fidelity_table.sh` at the smoke size, one seed: three real runs (pipeline on each convention, direct
     on the annotated labels), each recording its convention, and a targets table that is their own numbers."""
     import os
@@ -225,6 +225,20 @@ def test_fidelity_script_runs_both_conventions_and_the_control(tmp_path, cache_d
     )
     want = epe[("annotated", "prior")] - control["convention_oracle_test_epe"]
     assert float(removable["mean"]) == pytest.approx(want, abs=1e-6)
+    # `python -m handpose.oracle` measures the same on the finished run (for runs from before it was recorded)
+    from handpose.oracle import main as oracle_main
+
+    monkeypatch.setenv("HANDPOSE_CACHE", cache_dir)  # the runs' renders, read back
+    (control_dir,) = [p.parent for p in out.rglob("summary.json") if json.loads(p.read_text())["labels"] == "model"]
+    before = json.loads((control_dir / "summary.json").read_text())
+    for key in ("convention_oracle_test_epe", "convention_oracle_prior_epe"):
+        before["stages"][0].pop(key)
+    write_summary(control_dir, before)
+    assert oracle_main([str(control_dir), "--write"]) == 0
+    again = json.loads((control_dir / "summary.json").read_text())["stages"][0]
+    for key in ("convention_oracle_test_epe", "convention_oracle_prior_epe"):
+        assert again[key] == pytest.approx(control[key], abs=1e-4)
+    assert oracle_main([str(tmp_path)]) == 2  # not a run folder: said, not a traceback
     assert "Fidelity: targets" in proc.stdout
 
 

@@ -26,6 +26,47 @@ def test_generator_returns_the_prior_at_step_zero():
     assert torch.equal(pred.joints2d, pred.prior.joints2d)
 
 
+class _FixedOffset(torch.nn.Module):
+    """A deformation that returns one fixed offset per joint, whatever its input (records the input it saw)."""
+
+    def __init__(self, offset: torch.Tensor) -> None:
+        super().__init__()
+        self.offset = offset
+
+    def forward(self, joints: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        self.seen = joints
+        return self.offset.expand_as(joints)
+
+
+@pytest.mark.parametrize("frame", ["camera", "hand"])
+def test_deformation_frame_turns_the_offset_with_the_hand(frame):
+    """``deformation_frame=hand``: the deformation sees P̃ R (the hand in its own frame, where the prior's hand is the
+    hand model's un-rotated output) and its Δ is turned back by Rᵀ; ``camera``: P̃ and Δ as they are."""
+    stage = GeneratorStage(**SMALL, deformation_frame=frame).eval()
+    offset = torch.randn(1, 21, 3, generator=torch.Generator().manual_seed(0)) * 10.0
+    stage.deform = _FixedOffset(offset)
+    with torch.no_grad():
+        pred = stage(_batch()["image"])
+        prior = pred.prior
+        rot = prior.global_orient
+        assert not torch.allclose(rot, torch.eye(3).expand_as(rot), atol=1e-3)  # the hands are turned
+        want_in = prior.joints3d @ rot if frame == "hand" else prior.joints3d
+        delta = offset @ rot.mT if frame == "hand" else offset.expand_as(prior.joints3d)
+        torch.testing.assert_close(stage.deform.seen, want_in)
+        want = prior.joints3d + delta
+        torch.testing.assert_close(pred.joints3d, want - want[:, :1], atol=1e-4, rtol=1e-5)
+        if frame == "hand":  # in its own frame the prior's hand is the model's hand with no global rotation
+            rest = stage.prior.hand_model(torch.eye(3).expand_as(rot), prior.hand_pose, prior.betas).joints
+            torch.testing.assert_close(stage.deform.seen, rest - rest[:, :1], atol=1e-3, rtol=1e-4)
+
+
+def test_an_unknown_deformation_frame_is_named():
+    from handpose.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"deformation_frame='world'.*\['camera', 'hand'\]"):
+        GeneratorStage(**SMALL, deformation_frame="world")
+
+
 def test_freeze_prior_trains_only_the_deformation():
     stage = GeneratorStage(**SMALL, freeze_prior=True)
     names = {id(p) for p in stage.generator_parameters()}

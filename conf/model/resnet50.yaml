@@ -6,6 +6,9 @@ head_hidden: 1024
 dropout: 0.0
 # Stage II deformation: "gcn" (residual graph network, the paper) or "fc" (ablation).
 deformation: gcn
+# The frame the deformation works in: camera (the prior's output as it is) or hand (turned by the prior's global
+# rotation, so an offset fixed on the hand is one set of numbers for every view). The paper does not say.
+deformation_frame: camera
 deformation_options:
   hidden: 128
   num_blocks: 4

@@ -28,6 +28,7 @@ module:
   freeze_prior: false
   detach_prior: false
   deformation_lr: null   # null = lr (the paper: one rate for the whole generator)
+  deformation_frame: ${model.deformation_frame}
   critic: ${model.critic}
   critic_options: ${model.critic_options}
   lambda_wass: ${loss.lambda_wass}

@@ -25,6 +25,7 @@ module:
   freeze_prior: false
   detach_prior: false
   deformation_lr: null   # null = lr (the paper: one rate for the whole generator)
+  deformation_frame: ${model.deformation_frame}
 # Overrides merged onto the trainer config for this stage.
 trainer:
   max_epochs: 4   # departure: the paper trains 100 epochs (paper_resnet50 does)

@@ -137,3 +137,64 @@ def oracle_epes(
         "convention_oracle_test_epe": float(evaluate(hands, target, valid, "root_relative")["epe_mean"]),
         "convention_oracle_prior_epe": float(evaluate(joints, model, valid, "root_relative")["epe_mean"]),
     }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m handpose.oracle RUN [RUN ...] [--write]``: the oracle of finished control runs' stage I.
+
+    Each RUN is a folder of ``python -m handpose.train data.reader_options.labels=model`` with its stage-I checkpoint;
+    the oracle is measured on its test split as the run's data config reads it now. ``--write`` records the result
+    in the prior stage's row of the run's ``summary.json`` (for runs from before the training run recorded it), so
+    that ``python -m handpose.report`` splits their gap too.
+    """
+    import argparse
+    import json
+    from pathlib import Path
+
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    from handpose.runs import read_summary, write_summary
+    from handpose.utils.config import register_resolvers
+
+    parser = argparse.ArgumentParser(prog="python -m handpose.oracle", description=main.__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path)
+    parser.add_argument("--write", action="store_true", help="record the result in each run's summary.json")
+    args = parser.parse_args(argv)
+    register_resolvers()
+    status = 0
+    for run in args.runs:
+        config = run / ".hydra" / "config.yaml"
+        summary = read_summary(run) if (run / "summary.json").is_file() else None
+        row = next((r for r in (summary or {}).get("stages", []) if r.get("stage") == "prior"), None)
+        if not config.is_file() or row is None or not row.get("checkpoint"):
+            print(f"{run}: not a finished run with stage I (needs .hydra/config.yaml and summary.json's prior row)")
+            status = 2
+            continue
+        cfg = OmegaConf.load(config)
+        if cfg.data.name != "synthetic" or OmegaConf.select(cfg, "data.reader_options.labels") != "model":
+            print(f"{run}: trained on {cfg.data.name} with labels={OmegaConf.select(cfg, 'data.reader_options.labels')}; "
+                  "the oracle is measured on runs of the synthetic control labels (data.reader_options.labels=model)")  # fmt: skip
+            status = 2
+            continue
+        checkpoint = Path(row["checkpoint"])
+        if not checkpoint.is_file():  # a run folder moved since: the checkpoint by its place in the run
+            checkpoint = run / "prior" / "checkpoints" / checkpoint.name
+        module = instantiate(cfg.stage.prior.module, _convert_="all")
+        module.load_weights_from(str(checkpoint))
+        result = convention_oracle(module, instantiate(cfg.data, _convert_="all"))
+        if result is None:
+            print(f"{run}: no oracle (the prior's hand model is not the embedded one)")
+            status = 2
+            continue
+        print(f"{run}: stage I {result['convention_oracle_prior_epe']:.2f} mm on the model joints; with the convention "
+              f"applied exactly {result['convention_oracle_test_epe']:.2f} mm on the annotated keypoints "
+              f"({json.dumps(result)})")  # fmt: skip
+        if args.write:
+            row.update(result)
+            write_summary(run, summary)
+    return status
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

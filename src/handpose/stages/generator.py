@@ -7,9 +7,14 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from handpose.errors import ConfigError
 from handpose.models.deformation import build_deformation
 from handpose.models.prior import weak_perspective
 from handpose.stages.base import EvalMetrics, HandPoseStage, Prediction, adam
+
+
+#: Frames the deformation can work in (``model.deformation_frame``).
+DEFORMATION_FRAMES = ("camera", "hand")
 
 
 class GeneratorStage(HandPoseStage):
@@ -31,6 +36,12 @@ class GeneratorStage(HandPoseStage):
         deformation_lr: learning rate of the deformation network (None: ``lr``, as in the paper, which trains the
             whole generator at one rate). The deformation starts from zero while the prior is already trained, so
             a higher rate lets it learn within a short budget.
+        deformation_frame: the frame the deformation works in. ``"camera"``: P̃ as the prior returns it (root-relative
+            in the crop's camera frame) in, Δ in the same frame out. ``"hand"``: P̃ turned into the hand's own frame
+            by the prior's global rotation R (P̃ R), Δ computed there and turned back (Δ Rᵀ): an offset fixed on the
+            hand (a keypoint convention, a bone's proportion) is then the same numbers for every view, and the
+            deformation need not infer the hand's orientation to make it. The paper does not say which frame its
+            GCN works in.
     """
 
     stage_name = "generator"
@@ -43,9 +54,15 @@ class GeneratorStage(HandPoseStage):
         freeze_prior: bool = False,
         detach_prior: bool = False,
         deformation_lr: float | None = None,
+        deformation_frame: str = "camera",
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
+        if deformation_frame not in DEFORMATION_FRAMES:
+            raise ConfigError(
+                f"stage.{self.stage_name}.module.deformation_frame={deformation_frame!r}: expected one of "
+                f"{list(DEFORMATION_FRAMES)} (set it with model.deformation_frame)"
+            )
         self.save_hyperparameters()
         self.deform = build_deformation(
             deformation, self.prior.feature_dim, options_key=f"stage.{self.stage_name}.module.deformation_options",
@@ -77,7 +94,12 @@ class GeneratorStage(HandPoseStage):
     def forward(self, image: Tensor) -> Prediction:
         prior = self.prior(image)
         p = prior.joints3d.detach() if self.hparams.detach_prior else prior.joints3d
-        delta = self.deform(p, prior.features)
+        if self.hparams.get("deformation_frame", "camera") == "hand":
+            rot = prior.global_orient.detach() if self.hparams.detach_prior else prior.global_orient
+            rot = rot.to(p.dtype)
+            delta = self.deform(p @ rot, prior.features).to(p.dtype) @ rot.mT
+        else:
+            delta = self.deform(p, prior.features)
         joints3d = prior.joints3d + delta.float()
         joints3d = joints3d - joints3d[:, :1]  # stays root-relative even if Δ moves the wrist
         return Prediction(joints3d, weak_perspective(joints3d, prior.camera), prior)
