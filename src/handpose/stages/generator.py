@@ -12,7 +12,6 @@ from handpose.models.deformation import build_deformation
 from handpose.models.prior import weak_perspective
 from handpose.stages.base import EvalMetrics, HandPoseStage, Prediction, adam
 
-
 #: Frames the deformation can work in (``model.deformation_frame``).
 DEFORMATION_FRAMES = ("camera", "hand")
 
