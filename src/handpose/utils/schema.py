@@ -369,6 +369,12 @@ def _eval_counts() -> tuple[str, ...]:
     return EVAL_COUNTS
 
 
+def _deformation_frames() -> tuple[str, ...]:
+    from handpose.stages.generator import DEFORMATION_FRAMES
+
+    return DEFORMATION_FRAMES
+
+
 def _deformation_kinds() -> tuple[str, ...]:
     from handpose.models.deformation import DEFORMATION_KINDS
 
@@ -449,7 +455,7 @@ RULES: dict[str, dict[str, Rule]] = {
         "thresholds": if_str(one_of(_presets(3), " (a 3D threshold preset, or a list of mm)")),
         "thresholds_2d": if_str(one_of(_presets(2), " (a 2D threshold preset, or a list of px)")),
         "deformation": one_of(_deformation_kinds),
-        "deformation_frame": one_of(("camera", "hand")),
+        "deformation_frame": one_of(_deformation_frames),
         "critic": one_of(_critic_kinds),
         "n_critic": at_least(1, " (critic steps per batch)"),
         "gradient_clip": at_least(0, " (0 disables clipping)"),
