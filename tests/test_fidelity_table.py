@@ -152,6 +152,29 @@ def test_specific_gain_within_its_spread_is_not_met(tmp_path):
     assert rec["mean"] / 5.0 >= 0.5 and not rec["mean"] > 3 * rec["std"] and rec["met"] is False
 
 
+def test_stage_one_runs_alone_give_the_gap_and_their_own_final_stage(tmp_path):
+    """Runs of stage I only (`stages=[prior]`): the gap and its split are computed, the stage-II targets are not, and
+    the final stage is stage I itself (not a generator the runs never trained)."""
+    _write_runs(tmp_path, "annotated")
+    _write_runs(tmp_path, "model")
+    for run in tmp_path.iterdir():
+        summary = json.loads((run / "summary.json").read_text())
+        summary["stages"] = summary["stages"][:1]
+        write_summary(run, summary)
+    ((_, stages, targets),) = fidelity_tables(load_runs([tmp_path]))
+    assert {r["stage"] for r in stages.records} == {"prior", "direct"}
+    assert _target(targets, "gap")["mean"] == pytest.approx(5.0)
+    assert _target(targets, "of the gap, the labels' longer lever arm")["mean"] == pytest.approx(
+        statistics.fmean(o - c for o, c in zip(ORACLE, KNOWN[("model", "prior")]))
+    )
+    assert _target(targets, "stage II's refinement: gain on annotated minus on control")["n"] == 0
+    rec = _target(targets, "final stage (prior)")
+    assert rec["mean"] == pytest.approx(statistics.fmean(KNOWN[("annotated", "prior")]) / 75.0) and rec["n"] == 3
+    rec = _target(targets, "final stage / direct")
+    ratio = [p / d for p, d in zip(KNOWN[("annotated", "prior")], KNOWN[("annotated", "direct")])]
+    assert rec["mean"] == pytest.approx(statistics.fmean(ratio)) and rec["met"] is False
+
+
 def test_settings_and_conventions_group_the_runs(tmp_path):
     """A method override makes a setting of its own; a setting with one convention only, and real datasets, give no
     fidelity table; `python -m handpose.report` prints and writes the tables."""

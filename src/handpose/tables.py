@@ -541,7 +541,8 @@ def _fidelity_targets(by_labels: dict[str, list[Run]], what: str) -> Table:
     for labels, members in by_labels.items():
         step = Cell(_paired(_per_seed(members, "adversarial", "test_epe"), _per_seed(members, "generator", "test_epe")))
         add(f"stage III minus stage II, {labels} labels (mm)", "≤ 0", step, step.text(), None if not step.n else step.mean <= 0)
-    final = "adversarial" if _per_seed(ann, "adversarial", "test_epe") else "generator"
+    # the last stage the annotated runs reached (stage I alone where only it was run)
+    final = next((s for s in ("adversarial", "generator", "prior") if _per_seed(ann, s, "test_epe")), "adversarial")
     final_ratio = Cell(list(_per_seed(ann, final, "of_mean_pose").values()))
     add(f"final stage ({final}) on the annotated labels / mean pose", f"≤ {t['final_of_mean_pose']:.2f}", final_ratio,
         final_ratio.text(3), None if not final_ratio.n else final_ratio.mean <= t["final_of_mean_pose"])
