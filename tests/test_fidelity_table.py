@@ -210,7 +210,7 @@ def test_report_command_prints_the_fidelity_tables(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_fidelity_script_runs_both_conventions_and_the_control(tmp_path, cache_dir, monkeypatch):
+def test_fidelity_script_runs_both_conventions_and_the_control(tmp_path, cache_dir, monkeypatch, capsys):
     """`benchmarks/fidelity_table.sh` at the smoke size, one seed: three real runs (pipeline on each convention, direct
     on the annotated labels), each recording its convention, and a targets table that is their own numbers."""
     import os
@@ -262,6 +262,24 @@ def test_fidelity_script_runs_both_conventions_and_the_control(tmp_path, cache_d
     for key in ("convention_oracle_test_epe", "convention_oracle_prior_epe"):
         assert again[key] == pytest.approx(control[key], abs=1e-4)
     assert oracle_main([str(tmp_path)]) == 2  # not a run folder: said, not a traceback
+
+    # the same prior measured on data read with another reader option (--reader-option): printed, never recorded
+    def measured(*extra: str) -> dict:
+        capsys.readouterr()
+        assert oracle_main([str(control_dir), *extra]) == 0
+        line = capsys.readouterr().out.strip().splitlines()[-1]
+        return json.loads(line.rsplit(" (", 1)[1].removesuffix(")"))
+
+    same = measured("--reader-option", "wrist_proximal_mm=10.0")  # the default, spelled out: the same data
+    for key in ("convention_oracle_test_epe", "convention_oracle_prior_epe"):
+        assert same[key] == pytest.approx(control[key], abs=1e-4)
+    moved = measured("--reader-option", "wrist_proximal_mm=0")  # the annotated wrist at the model's
+    assert moved["convention_oracle_test_epe"] != pytest.approx(control["convention_oracle_test_epe"], abs=1e-3)
+    assert json.loads((control_dir / "summary.json").read_text())["stages"][0] == again
+    for bad in (["--reader-option", "labels=annotated"], ["--reader-option", "wrist_proximal_mm=0", "--write"]):
+        with pytest.raises(SystemExit) as err:
+            oracle_main([str(control_dir), *bad])
+        assert err.value.code == 2
     assert "Fidelity: targets" in proc.stdout
 
 

@@ -145,12 +145,16 @@ def main(argv: list[str] | None = None) -> int:
     Each RUN is a folder of ``python -m handpose.train data.reader_options.labels=model`` with its stage-I checkpoint;
     the oracle is measured on its test split as the run's data config reads it now. ``--write`` records the result
     in the prior stage's row of the run's ``summary.json`` (for runs from before the training run recorded it), so
-    that ``python -m handpose.report`` splits their gap too.
+    that ``python -m handpose.report`` splits their gap too. ``--reader-option KEY=VALUE`` measures the same prior
+    on the synthetic data read with that ``data.reader_options`` value instead of the run's own, e.g.
+    ``wrist_proximal_mm=10`` for a run trained with the wrist at the model's: the lever arm of one prior under
+    another annotation convention (not recorded: it is not the run's setting).
     """
     import argparse
     import json
     from pathlib import Path
 
+    import yaml
     from hydra.utils import instantiate
     from omegaconf import OmegaConf
 
@@ -160,7 +164,20 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m handpose.oracle", description=main.__doc__.split("\n\n")[0])
     parser.add_argument("runs", nargs="+", type=Path)
     parser.add_argument("--write", action="store_true", help="record the result in each run's summary.json")
+    parser.add_argument("--reader-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="measure on the synthetic data read with this data.reader_options value instead of the "
+                        "run's own (repeatable; a renderer or convention setting, not labels; not with --write)")  # fmt: skip
     args = parser.parse_args(argv)
+    fields = sorted(set(SyntheticConfig.__dataclass_fields__) - {"hand_model"})
+    options = {}
+    for item in args.reader_option:
+        key, sep, value = item.partition("=")
+        if not sep or key not in fields:
+            parser.error(f"--reader-option {item!r}: expected KEY=VALUE with KEY one of the synthetic renderer's "
+                         f"settings {fields} (the labels stay the run's control labels)")  # fmt: skip
+        options[key] = yaml.safe_load(value)
+    if options and args.write:
+        parser.error("--reader-option measures a setting other than the run's own: it is not recorded (drop --write)")
     register_resolvers()
     status = 0
     for run in args.runs:
@@ -177,6 +194,8 @@ def main(argv: list[str] | None = None) -> int:
                   "the oracle is measured on runs of the synthetic control labels (data.reader_options.labels=model)")  # fmt: skip
             status = 2
             continue
+        for key, value in options.items():
+            OmegaConf.update(cfg, f"data.reader_options.{key}", value, force_add=True)
         checkpoint = Path(row["checkpoint"])
         if not checkpoint.is_file():  # a run folder moved since: the checkpoint by its place in the run
             checkpoint = run / "prior" / "checkpoints" / checkpoint.name
@@ -187,7 +206,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{run}: no oracle (the prior's hand model is not the embedded one)")
             status = 2
             continue
-        print(f"{run}: stage I {result['convention_oracle_prior_epe']:.2f} mm on the model joints; with the convention "
+        where = "".join(f" {k}={v}" for k, v in options.items())
+        print(f"{run}:{' with data.reader_options' + where + ',' if where else ''} "
+              f"stage I {result['convention_oracle_prior_epe']:.2f} mm on the model joints; with the convention "
               f"applied exactly {result['convention_oracle_test_epe']:.2f} mm on the annotated keypoints "
               f"({json.dumps(result)})")  # fmt: skip
         if args.write:
