@@ -45,7 +45,7 @@ from handpose.losses import pose_loss
 from handpose.metrics.functional import epe_mean, joint_errors
 from handpose.metrics.protocols import proper_rotation
 from handpose.models.deformation import build_deformation
-from handpose.oracle import annotate_hands, convention_of
+from handpose.oracle import annotate_hands, convention_of, prior_outputs
 from handpose.utils.config import register_resolvers
 
 
@@ -55,19 +55,6 @@ def _labels(cfg, labels: str, split: str) -> tuple[HandDataset, torch.Tensor]:
     dm = instantiate(data_cfg, _convert_="all")
     ds = HandDataset(dm._main_records(split), dm._builder(False), False)
     return ds, torch.stack([ds[i]["joints3d"] for i in range(len(ds))])
-
-
-@torch.no_grad()
-def _prior_outputs(module, ds: HandDataset) -> tuple[torch.Tensor, torch.Tensor, np.ndarray, np.ndarray]:
-    """The prior's image features and joints (float32 tensors), and its vertices and shapes (float64 arrays)."""
-    feats, joints, verts, betas = [], [], [], []
-    for batch in torch.utils.data.DataLoader(ds, batch_size=100, num_workers=0):
-        out = module.prior(module._image(batch))
-        feats.append(out.features.float())
-        joints.append(out.joints3d.float())
-        verts.append(out.vertices.double().numpy())
-        betas.append(out.betas.double().numpy())
-    return torch.cat(feats), torch.cat(joints), np.concatenate(verts), np.concatenate(betas)
 
 
 def _random_turns(n: int, degrees: float, seed: int) -> torch.Tensor:
@@ -146,10 +133,12 @@ def main(argv: list[str] | None = None) -> dict:
     for split in ("train", "test"):
         ds, annotated = _labels(cfg, "annotated", split)
         _, model = _labels(cfg, "model", split)
-        feats, prior, verts, betas = _prior_outputs(module, ds)
+        out = prior_outputs(module, ds)
+        feats, prior = out["features"], out["joints3d"]
         # the prior's hands with the convention applied exactly (handpose.oracle)
-        exact = torch.from_numpy(annotate_hands(prior.double().numpy(), verts, betas, convention)).float()
-        parts[split] = {"f": feats, "p": prior, "y": annotated, "m": model, "o": exact}
+        hands = annotate_hands(prior.double().numpy(), out["vertices"].double().numpy(), out["betas"].double().numpy(),
+                               convention)  # fmt: skip
+        parts[split] = {"f": feats, "p": prior, "y": annotated, "m": model, "o": torch.from_numpy(hands).float()}
     rows = []
     inputs = [f"rotated {float(a):g}" for a in args.angles.split(",") if a.strip()] + ["prior"]
     for name in inputs:

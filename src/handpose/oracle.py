@@ -82,22 +82,30 @@ def convention_oracle(module: Any, datamodule: Any, batch_size: int = 100) -> di
     where = f"the data.test_split key set to {hp.test_split!r}"
     control = datamodule._read(hp.name, hp.root, hp.test_split, options, where)
     annotated = datamodule._read(hp.name, hp.root, hp.test_split, {**options, "labels": "annotated"}, where)
-    dataset = HandDataset(control, datamodule._builder(False), False)
+    out = {k: v.double().numpy() for k, v in prior_outputs(module, HandDataset(control, datamodule._builder(False), False),
+                                                              batch_size).items()}  # fmt: skip
+    return oracle_epes(out["joints3d"], out["vertices"], out["betas"], control, annotated, convention_of(options))
+
+
+@torch.no_grad()
+def prior_outputs(module: Any, dataset: Any, batch_size: int = 100) -> dict[str, torch.Tensor]:
+    """A stage module's prior on every un-augmented sample of ``dataset`` (a ``HandDataset``), in eval mode (the
+    module's mode is restored): ``features`` (B, F), ``joints3d`` (B, 21, 3), ``vertices`` (B, V, 3) and ``betas``
+    (B, 10), float32 tensors on the CPU."""
+    keys = ("features", "joints3d", "vertices", "betas")
+    outputs: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
     was_training = module.training
     module.eval()
-    joints, vertices, betas = [], [], []
     try:
         for start in range(0, len(dataset), batch_size):
             indices = list(range(start, min(start + batch_size, len(dataset))))
             batch = torch.utils.data.default_collate(dataset.samples(indices, [None] * len(indices)))
-            out = module.prior(module._image({"image": batch["image"].to(module.device)}))
-            joints.append(out.joints3d.double().cpu().numpy())
-            vertices.append(out.vertices.double().cpu().numpy())
-            betas.append(out.betas.double().cpu().numpy())
+            prior = module.prior(module._image({"image": batch["image"].to(module.device)}))
+            for k in keys:
+                outputs[k].append(getattr(prior, k).float().cpu())
     finally:
         module.train(was_training)
-    return oracle_epes(np.concatenate(joints), np.concatenate(vertices), np.concatenate(betas), control, annotated,
-                       convention_of(options))  # fmt: skip
+    return {k: torch.cat(v) for k, v in outputs.items()}
 
 
 def convention_of(reader_options: dict[str, Any]) -> AnnotationConvention:
