@@ -64,6 +64,7 @@ def test_root_keys_are_typed(tmp_path):
         ("stage.prior.trainer.max_epochs=0", "stage.prior.trainer.max_epochs=0: must be ≥ 1"),
         ("stage.generator.max_batches=0", "stage.generator.max_batches=0: must be ≥ 1"),
         ("+trainer.max_steps=0", "trainer.max_steps=0: must be ≥ 1 (or -1"),
+        ("model.small_map_wgrad=-1", "model.small_map_wgrad=-1 (used as stage.prior.module.small_map_wgrad): must be ≥ 0"),
     ],
 )
 def test_sizes_must_be_positive(override, expected, tmp_path):

@@ -4,6 +4,10 @@ backbone: resnet18   # departure: the paper uses ResNet-50 (model=resnet50; size
 weights: null
 head_hidden: 512
 dropout: 0.0
+# Encoder convolutions whose output map has at most this many positions (H x W) compute their weight gradient as
+# one matrix product on the CPU in fp32: the same gradient as the library's (to float rounding), 2-4x faster than
+# oneDNN's kernel on the 2 x 2 maps of the last block at 64 px crops; 0 keeps the library's kernel everywhere.
+small_map_wgrad: 4
 # Stage II deformation: "gcn" (residual graph network, the paper) or "fc" (ablation).
 deformation: gcn
 # The frame the deformation works in: camera (the prior's output as it is) or hand (turned by the prior's global

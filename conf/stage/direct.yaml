@@ -26,6 +26,7 @@ module:
   thresholds: ${data.thresholds}
   thresholds_2d: ${data.thresholds_2d}
   channels_last: true
+  small_map_wgrad: ${model.small_map_wgrad}
 # Stage I's trainer overrides (max_epochs 10 by default). To give the control its own budget, replace the whole
 # node: `'stage.direct.trainer={max_epochs: 5}'`.
 trainer: ${stage.prior.trainer}

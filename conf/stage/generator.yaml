@@ -20,6 +20,7 @@ module:
   thresholds: ${data.thresholds}
   thresholds_2d: ${data.thresholds_2d}
   channels_last: true
+  small_map_wgrad: ${model.small_map_wgrad}
   deformation: ${model.deformation}
   deformation_options: ${model.deformation_options}
   freeze_prior: false

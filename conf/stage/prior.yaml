@@ -21,6 +21,7 @@ module:
   thresholds: ${data.thresholds}
   thresholds_2d: ${data.thresholds_2d}
   channels_last: true
+  small_map_wgrad: ${model.small_map_wgrad}
 # Overrides merged onto the trainer config for this stage.
 trainer:
   max_epochs: 10   # departure: the paper trains 100 epochs (paper_resnet50 does)

@@ -1,7 +1,8 @@
-"""Precision and layout per stage: bf16 autocast vs fp32, channels-last vs contiguous (NCHW) encoder input, and
-``torch.compile`` of the encoder vs eager — each with the validation EPE after the same short training.
+"""Precision and layout per stage: bf16 autocast vs fp32, channels-last vs contiguous (NCHW) encoder input,
+``torch.compile`` of the encoder vs eager, and the small-map weight gradient as one matrix product vs the library's
+kernel — each with the validation EPE after the same short training.
 
-Four copies of the stage start from the same seed (the same initial weights) and train in lockstep on the same
+Five copies of the stage start from the same seed (the same initial weights) and train in lockstep on the same
 batches of the synthetic training set, one step each per batch in rotating order, with the plain PyTorch loop
 (:class:`~handpose.bench.common.PlainLoop`); every step is timed, the first ``warmup`` steps (which include
 compilation for the compiled copy) are not counted. Then each copy is evaluated on the validation split in its own
@@ -13,7 +14,10 @@ each around the stage's ``trainer.precision`` — by default what it resolves to
 * ``other``: the other precision;
 * ``nchw``: the default precision, contiguous encoder input and weights (``channels_last=False``);
 * ``compiled``: the default with the encoder ``nn.Module.compile()``-d (inductor). Evaluated eagerly (the same
-  weights; compiling the eval-mode graph again would take as long as the first compile).
+  weights; compiling the eval-mode graph again would take as long as the first compile);
+* ``library_wgrad``: the default with ``small_map_wgrad=0``: every convolution's weight gradient from the library's
+  kernel (:mod:`handpose.models.conv`; the default takes it as one matrix product on maps of ≤ 4 positions, in fp32
+  only, so under bf16 the two copies compute alike).
 
 Where bf16 is emulated (a CPU without AMX or AVX-512 BF16, where a bf16 step takes about ten times an fp32 one), the
 bf16 copy is timed over its first :data:`EMULATED_STEPS` steps only and not evaluated: its figure keeps the step-time
@@ -39,13 +43,16 @@ EMULATED_STEPS = 8
 
 
 def variants(default: str) -> dict[str, dict[str, Any]]:
-    """The four copies around the machine's default precision ``default`` (``bf16-mixed`` or ``32-true``)."""
+    """The five copies around the machine's default precision ``default`` (``bf16-mixed`` or ``32-true``);
+    ``small_map_wgrad`` None keeps the configured value."""
     other = "32-true" if default == "bf16-mixed" else "bf16-mixed"
+    same = {"channels_last": True, "compile": False, "small_map_wgrad": None}
     return {
-        "base": {"precision": default, "channels_last": True, "compile": False},
-        "other": {"precision": other, "channels_last": True, "compile": False},
-        "nchw": {"precision": default, "channels_last": False, "compile": False},
-        "compiled": {"precision": default, "channels_last": True, "compile": True},
+        "base": {"precision": default, **same},
+        "other": {"precision": other, **same},
+        "nchw": {"precision": default, **same, "channels_last": False},
+        "compiled": {"precision": default, **same, "compile": True},
+        "library_wgrad": {"precision": default, **same, "small_map_wgrad": 0},
     }
 
 
@@ -68,6 +75,13 @@ def comparisons(default: str) -> list[tuple[str, str, str, str, str]]:
             "compiled",
             "base",
             f"compiled step time / eager step time (both {short})",
+        ),
+        (
+            "small_map_wgrad",
+            "small-map weight gradient as one matrix product vs the library's kernel",
+            "base",
+            "library_wgrad",
+            f"step time with / without the matrix-product weight gradient on small maps (both {short})",
         ),
     ]
 
@@ -109,7 +123,8 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
     with common.quiet():
         for name in names:
             v = copies[name]
-            modules[name] = common.build_stage(cfg, stage, channels_last=v["channels_last"])
+            extra = {} if v["small_map_wgrad"] is None else {"small_map_wgrad": v["small_map_wgrad"]}
+            modules[name] = common.build_stage(cfg, stage, channels_last=v["channels_last"], **extra)
             if v["compile"]:
                 modules[name].prior.encoder.compile()
             loops[name] = common.PlainLoop(modules[name], v["precision"])
@@ -169,8 +184,10 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
 
         def side(name: str) -> dict[str, Any]:
             v = copies[name]
-            label = f"{v['precision']}, {'channels-last' if v['channels_last'] else 'NCHW'}" + (
-                ", compiled" if v["compile"] else ""
+            label = (
+                f"{v['precision']}, {'channels-last' if v['channels_last'] else 'NCHW'}"
+                + (", compiled" if v["compile"] else "")
+                + (", library weight gradient" if v["small_map_wgrad"] == 0 else "")
             )
             return timed_side(label, times[name], "ms/step", epe_mm=epe[name])
 

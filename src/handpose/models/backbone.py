@@ -6,6 +6,8 @@ import torch
 import torchvision
 from torch import Tensor, nn
 
+from handpose.models.conv import DEFAULT_MAX_POSITIONS, use_small_map_wgrad
+
 FEATURE_DIMS = {"resnet18": 512, "resnet34": 512, "resnet50": 2048}
 
 
@@ -16,9 +18,14 @@ class ResNetEncoder(nn.Module):
         name: ``resnet18``, ``resnet34`` or ``resnet50``.
         weights: torchvision weights name (e.g. ``"IMAGENET1K_V1"``) to load from the local torch hub cache, or None
             for random initialisation (the paper's setting and the default; nothing is downloaded).
+        small_map_wgrad: convolutions whose output map has at most this many positions (H × W) compute their weight
+            gradient as one matrix product on the CPU in fp32 (:mod:`handpose.models.conv`: oneDNN's kernel is
+            several times slower there); 0 keeps the library's kernel everywhere. Values and parameters are the same.
     """
 
-    def __init__(self, name: str = "resnet18", weights: str | None = None) -> None:
+    def __init__(
+        self, name: str = "resnet18", weights: str | None = None, small_map_wgrad: int = DEFAULT_MAX_POSITIONS
+    ) -> None:
         super().__init__()
         if name not in FEATURE_DIMS:
             raise ValueError(f"model.backbone must be one of {sorted(FEATURE_DIMS)}, got {name!r}")
@@ -30,6 +37,7 @@ class ResNetEncoder(nn.Module):
                 f"cache ({torch.hub.get_dir()}/checkpoints) or set model.weights=null for random initialisation"
             ) from exc
         net.fc = nn.Identity()
+        use_small_map_wgrad(net, small_map_wgrad)
         self.net = net
         self.feature_dim = FEATURE_DIMS[name]
 

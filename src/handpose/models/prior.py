@@ -14,6 +14,7 @@ from torch import Tensor, nn
 
 from handpose.hand.hand_model import NUM_BETAS, HandModel
 from handpose.models.backbone import ResNetEncoder
+from handpose.models.conv import DEFAULT_MAX_POSITIONS
 from handpose.models.rotation import rot6d_to_matrix
 
 
@@ -65,6 +66,7 @@ class PriorNet(nn.Module):
         hand_model: the hand-model layer (its ``pose_dim`` sets the regressor's pose output).
         backbone: ResNet name; ``weights``: torchvision weights name or None (random init).
         image_size: crop side in px (sets the camera's centre); ``camera_scale``: ``s0`` in px/mm.
+        small_map_wgrad: see :class:`~handpose.models.backbone.ResNetEncoder`.
     """
 
     def __init__(
@@ -76,9 +78,10 @@ class PriorNet(nn.Module):
         image_size: int = 128,
         camera_scale: float = 0.4,
         dropout: float = 0.0,
+        small_map_wgrad: int = DEFAULT_MAX_POSITIONS,
     ) -> None:
         super().__init__()
-        self.encoder = ResNetEncoder(backbone, weights)
+        self.encoder = ResNetEncoder(backbone, weights, small_map_wgrad)
         self.hand_model = hand_model
         self.regressor = ManoRegressor(self.encoder.feature_dim, hand_model.pose_dim, head_hidden, dropout)
         self.image_size, self.camera_scale = image_size, camera_scale

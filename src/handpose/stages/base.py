@@ -21,6 +21,7 @@ from handpose.losses import supervised_losses
 from handpose.data.sample import joints3d_to_camera, to_original_image
 from handpose.metrics.keypoint import MultiProtocolMetric, flatten_scalars
 from handpose.metrics.protocols import PROTOCOLS, applicable_protocols
+from handpose.models.conv import DEFAULT_MAX_POSITIONS
 from handpose.models.prior import PriorNet, PriorOutput
 
 log = logging.getLogger(__name__)
@@ -133,6 +134,9 @@ class HandPoseStage(L.LightningModule):
         thresholds: 3D PCK thresholds (list in mm, or a preset name such as ``"zimmermann"``; None: 20–50 mm).
         thresholds_2d: 2D PCK thresholds in px (None: 0–30 px).
         channels_last: run the encoder in channels-last memory format (faster on CPU with bf16).
+        small_map_wgrad: encoder convolutions whose output map has at most this many positions compute their weight
+            gradient as one matrix product on the CPU in fp32 (:mod:`handpose.models.conv`; the same gradient, faster
+            than oneDNN's kernel on small maps); 0: the library's kernel everywhere.
     """
 
     def __init__(
@@ -157,6 +161,7 @@ class HandPoseStage(L.LightningModule):
         thresholds: list[float] | str | None = None,
         thresholds_2d: list[float] | str | None = None,
         channels_last: bool = True,
+        small_map_wgrad: int = DEFAULT_MAX_POSITIONS,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
@@ -164,7 +169,9 @@ class HandPoseStage(L.LightningModule):
             raise ValueError(f"scheduler must be 'none' or 'cosine', got {scheduler!r}")
         # Camera scale prior: crop px per mm for a ~150 mm hand box enlarged by scale_factor to fill the crop.
         camera_scale = image_size / (scale_factor * 150.0)
-        self.prior = PriorNet(HandModel(**(hand_model or {})), backbone, weights, head_hidden, image_size, camera_scale, dropout)
+        self.prior = PriorNet(
+            HandModel(**(hand_model or {})), backbone, weights, head_hidden, image_size, camera_scale, dropout, small_map_wgrad
+        )
         if channels_last:
             self.prior.encoder.to(memory_format=torch.channels_last)
         self.configure_evaluation(headline_protocol, eval_protocols, thresholds, thresholds_2d)

@@ -461,6 +461,7 @@ RULES: dict[str, dict[str, Rule]] = {
         "gradient_clip": at_least(0, " (0 disables clipping)"),
         "max_bad_steps": at_least(0, " (non-finite losses in a row that are skipped)"),
         "coord_scale_mm": above(0),
+        "small_map_wgrad": at_least(0, " (output positions; 0: the library's weight gradient everywhere)"),
     },
     "deformation_options": {
         "hidden": POSITIVE_INT,

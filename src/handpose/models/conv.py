@@ -1,0 +1,146 @@
+"""Convolutions whose weight gradient is one matrix product where the output map is tiny.
+
+On the CPU, PyTorch runs a convolution's backward pass through oneDNN. For maps of a few positions — the last
+ResNet block at the default 64 px crops works on 2 × 2 maps — oneDNN's backward-*weights* kernel is several times
+slower than the matrix product it amounts to: measured on a 2-vCPU AMD EPYC (AVX2, fp32, batch 32, channels-last),
+a 512 → 512 3 × 3 convolution on 2 × 2 maps takes 40 ms forward + backward through the library and 16 ms with the
+weight gradient as one product; the ResNet-18 stage-I step goes from 353 to 291 ms (``python -m handpose.bench
+--only precision.prior`` measures it per stage, ``small_map_wgrad``).
+
+:class:`SmallMapConv2d` keeps everything else of :class:`torch.nn.Conv2d`: the forward pass and the input gradient
+are the library's own calls, the parameters and their names are the same (checkpoints load either way), and the
+weight gradient is the same sum, ``∂L/∂W = Σ_b ∂L/∂Y_b · unfold(X_b)ᵀ``, accumulated in another order (it agrees with
+the library's to float rounding; tested). It takes this path only where it pays and is safe: on the CPU, in fp32
+(not under autocast), with gradients enabled, ``groups == 1``, zero padding given as numbers, and an output map of
+at most ``max_positions`` positions (H × W). Everywhere else — inference, export, a GPU, bf16 autocast, larger
+maps — it is ``nn.Conv2d`` exactly.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+#: Default threshold: output maps of at most this many positions take the matrix-product weight gradient. At 2 × 2
+#: (4 positions) it was 2–4× faster than oneDNN's kernel for 256–512 channels on the machine above; at 4 × 4 (16)
+#: the two were level, and for 64 channels at 4 × 4 the library was faster.
+DEFAULT_MAX_POSITIONS = 4
+
+
+class _GemmWeightGradConv(torch.autograd.Function):
+    """``F.conv2d`` forward; backward: the library's input gradient, the weight gradient as one matrix product."""
+
+    @staticmethod
+    def forward(
+        ctx: Any, x: Tensor, weight: Tensor, bias: Tensor | None, stride: Any, padding: Any, dilation: Any
+    ) -> Tensor:
+        ctx.save_for_backward(x, weight)
+        ctx.conf = (stride, padding, dilation)
+        ctx.has_bias = bias is not None
+        return F.conv2d(x, weight, bias, stride, padding, dilation)
+
+    @staticmethod
+    def backward(ctx: Any, grad_out: Tensor) -> tuple[Tensor | None, ...]:
+        x, weight = ctx.saved_tensors
+        stride, padding, dilation = ctx.conf
+        grad_x = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_x = torch.ops.aten.convolution_backward(
+                grad_out,
+                x,
+                weight,
+                None,
+                list(stride),
+                list(padding),
+                list(dilation),
+                False,
+                [0, 0],
+                1,
+                [True, False, False],
+            )[0]
+        if ctx.needs_input_grad[1]:
+            batch, out_channels = x.shape[0], weight.shape[0]
+            cols = F.unfold(x, weight.shape[2:], dilation, padding, stride)  # (B, C·kh·kw, L)
+            g = grad_out.reshape(batch, out_channels, -1)  # (B, O, L)
+            # Σ_b g_b · cols_bᵀ as one (O, B·L) × (B·L, C·kh·kw) product.
+            grad_w = g.transpose(0, 1).reshape(out_channels, -1) @ cols.transpose(1, 2).reshape(-1, cols.shape[1])
+            grad_w = grad_w.reshape(weight.shape)
+            if weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous():
+                grad_w = grad_w.contiguous(memory_format=torch.channels_last)  # the parameter's own layout
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            grad_b = grad_out.sum(dim=(0, 2, 3))
+        return grad_x, grad_w, grad_b, None, None, None
+
+
+def output_positions(conv: nn.Conv2d, height: int, width: int) -> int:
+    """H × W of ``conv``'s output map for an ``height`` × ``width`` input (numeric padding)."""
+    size = 1
+    for n, k, s, p, d in zip((height, width), conv.kernel_size, conv.stride, conv.padding, conv.dilation):  # type: ignore[arg-type]
+        size *= max(0, (n + 2 * p - d * (k - 1) - 1) // s + 1)
+    return size
+
+
+class SmallMapConv2d(nn.Conv2d):
+    """:class:`torch.nn.Conv2d` whose weight gradient is one matrix product where its output map is small (the
+    module docstring says when). ``max_positions``: the largest output map (H × W) that takes that path; 0 never."""
+
+    max_positions: int = DEFAULT_MAX_POSITIONS
+
+    def _takes_gemm_path(self, x: Tensor) -> bool:
+        return (
+            self.max_positions > 0
+            and x.device.type == "cpu"
+            and x.dtype == torch.float32
+            and torch.is_grad_enabled()
+            and self.weight.requires_grad
+            and not torch.is_autocast_enabled("cpu")
+            and self.groups == 1
+            and self.padding_mode == "zeros"
+            and not isinstance(self.padding, str)
+            and x.dim() == 4
+            and output_positions(self, x.shape[-2], x.shape[-1]) <= self.max_positions
+        )
+
+    def _conv_forward(self, input: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+        if self._takes_gemm_path(input):
+            return _GemmWeightGradConv.apply(input, weight, bias, self.stride, self.padding, self.dilation)
+        return super()._conv_forward(input, weight, bias)
+
+    def extra_repr(self) -> str:
+        return f"{super().extra_repr()}, max_positions={self.max_positions}"
+
+
+def use_small_map_wgrad(module: nn.Module, max_positions: int = DEFAULT_MAX_POSITIONS) -> int:
+    """Replace every plain :class:`torch.nn.Conv2d` inside ``module`` by a :class:`SmallMapConv2d` with the same
+    settings and the *same* parameter objects (no new initialisation, no random numbers drawn; the state dict and
+    an optimiser built before keep working). ``max_positions <= 0`` changes nothing. Returns how many were replaced."""
+    if max_positions <= 0:
+        return 0
+    replaced = 0
+    for parent in list(module.modules()):
+        for name, child in list(parent.named_children()):
+            if type(child) is not nn.Conv2d:
+                continue
+            new = nn.utils.skip_init(
+                SmallMapConv2d,
+                child.in_channels,
+                child.out_channels,
+                child.kernel_size,
+                stride=child.stride,
+                padding=child.padding,
+                dilation=child.dilation,
+                groups=child.groups,
+                bias=child.bias is not None,
+                padding_mode=child.padding_mode,
+                device=child.weight.device,
+            )
+            new.weight = child.weight
+            new.bias = child.bias
+            new.max_positions = int(max_positions)
+            new.train(child.training)
+            setattr(parent, name, new)
+            replaced += 1
+    return replaced

@@ -1,0 +1,140 @@
+"""``SmallMapConv2d``: the weight gradient as one matrix product on small maps — the same gradients as the library's
+convolution (checked against a float64 reference), the same forward pass and parameters, and the library's path
+wherever the fast path does not apply."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from handpose.models.backbone import ResNetEncoder
+from handpose.models.conv import SmallMapConv2d, output_positions, use_small_map_wgrad
+
+GEMM_NODE = "_GemmWeightGradConvBackward"
+
+# (in, out, kernel, stride, padding, dilation, input side, bias): the 2 x 2 maps of ResNet-18's last block at 64 px,
+# its stride-2 entry and 1 x 1 shortcut, a dilated kernel and a biased one, and a 3 x 3 output (9 positions).
+CASES = [
+    (16, 24, 3, 1, 1, 1, 2, False),
+    (12, 24, 3, 2, 1, 1, 4, False),
+    (12, 24, 1, 2, 0, 1, 4, False),
+    (8, 8, 3, 1, 2, 2, 2, False),
+    (8, 6, 3, 1, 1, 1, 2, True),
+    (8, 6, 3, 1, 1, 1, 3, True),
+]
+
+
+def _pair(case, channels_last):
+    cin, cout, k, s, p, d, side, bias = case
+    torch.manual_seed(0)
+    ref = nn.Conv2d(cin, cout, k, s, p, d, bias=bias)
+    fast = nn.Sequential(nn.Conv2d(cin, cout, k, s, p, d, bias=bias))
+    fast[0].load_state_dict(ref.state_dict())
+    use_small_map_wgrad(fast, max_positions=16)
+    x = torch.randn(5, cin, side, side)
+    if channels_last:
+        ref, fast = ref.to(memory_format=torch.channels_last), fast.to(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last)
+    return ref, fast[0], x
+
+
+@pytest.mark.parametrize("channels_last", [False, True])
+@pytest.mark.parametrize("case", CASES)
+def test_the_gradients_are_the_library_convolutions(case, channels_last):
+    ref, fast, x = _pair(case, channels_last)
+    xr, xf = x.clone().requires_grad_(), x.clone().requires_grad_()
+    yr, yf = ref(xr), fast(xf)
+    assert type(yf.grad_fn).__name__ == GEMM_NODE  # the fast path was taken
+    assert torch.equal(yr, yf)  # the forward pass is the library's own call
+    g = torch.randn_like(yr)
+    yr.backward(g)
+    yf.backward(g)
+    # independent reference: the same convolution in float64 through the library
+    ref64 = nn.Conv2d(
+        *[getattr(ref, a) for a in ("in_channels", "out_channels", "kernel_size", "stride", "padding", "dilation")],
+        bias=ref.bias is not None,
+    ).double()
+    ref64.load_state_dict({k: v.double() for k, v in ref.state_dict().items()})
+    x64 = x.double().requires_grad_()
+    ref64(x64).backward(g.double())
+    for name, got, lib, exact in [
+        ("input", xf.grad, xr.grad, x64.grad),
+        ("weight", fast.weight.grad, ref.weight.grad, ref64.weight.grad),
+    ] + ([("bias", fast.bias.grad, ref.bias.grad, ref64.bias.grad)] if ref.bias is not None else []):
+        scale = exact.abs().max().item()
+        assert (got.double() - exact).abs().max().item() <= 1e-5 * scale, name
+        assert (got - lib).abs().max().item() <= 1e-5 * scale, name
+    # the weight gradient keeps the parameter's memory layout, as the library's does
+    for layout in (torch.contiguous_format, torch.channels_last):
+        assert fast.weight.grad.is_contiguous(memory_format=layout) == ref.weight.grad.is_contiguous(
+            memory_format=layout
+        )
+
+
+def test_the_library_path_wherever_the_fast_one_does_not_apply():
+    conv = nn.Sequential(nn.Conv2d(8, 8, 3, padding=1))
+    use_small_map_wgrad(conv, max_positions=4)
+    conv = conv[0]
+    small, large = torch.randn(2, 8, 2, 2), torch.randn(2, 8, 3, 3)
+    assert type(conv(small).grad_fn).__name__ == GEMM_NODE
+    assert type(conv(large).grad_fn).__name__ != GEMM_NODE  # 9 output positions > 4
+    with torch.no_grad():
+        assert conv(small).grad_fn is None
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = conv(small)
+        assert out.dtype == torch.bfloat16 and type(out.grad_fn).__name__ != GEMM_NODE
+    conv.weight.requires_grad_(False)  # a frozen encoder (freeze_prior): no weight gradient to compute
+    assert type(conv(small.requires_grad_()).grad_fn).__name__ != GEMM_NODE
+    conv.weight.requires_grad_(True)
+    small = small.detach()
+    conv.max_positions = 0
+    assert type(conv(small).grad_fn).__name__ != GEMM_NODE
+
+
+def test_output_positions_follow_the_convolution_arithmetic():
+    for cin, cout, k, s, p, d, side, _ in CASES:
+        conv = nn.Conv2d(cin, cout, k, s, p, d)
+        h, w = conv(torch.zeros(1, cin, side, side + 1)).shape[-2:]
+        assert output_positions(conv, side, side + 1) == h * w
+
+
+def test_the_swap_keeps_the_parameters_and_draws_no_random_numbers():
+    torch.manual_seed(3)
+    net = ResNetEncoder("resnet18", small_map_wgrad=0).net
+    params = {n: p for n, p in net.named_parameters()}
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+    rng = torch.get_rng_state()
+    assert use_small_map_wgrad(net, 4) == sum(1 for m in net.modules() if isinstance(m, nn.Conv2d)) == 20
+    assert torch.equal(torch.get_rng_state(), rng)
+    assert all(isinstance(m, SmallMapConv2d) for m in net.modules() if isinstance(m, nn.Conv2d))
+    assert all(p is params[n] for n, p in net.named_parameters())  # an optimiser built before still holds them
+    after = net.state_dict()
+    assert list(after) == list(state) and all(torch.equal(after[k], v) for k, v in state.items())
+    assert use_small_map_wgrad(nn.Sequential(nn.Conv2d(1, 1, 1)), 0) == 0
+
+
+def test_an_encoder_trains_with_the_library_gradients():
+    """ResNet-18 at 64 px (its last block on 2 x 2 maps): the same initial weights with and without the fast path give
+    the same feature and, to float rounding, the same gradient for every parameter."""
+    torch.manual_seed(0)
+    fast = ResNetEncoder("resnet18").train()
+    torch.manual_seed(0)
+    lib = ResNetEncoder("resnet18", small_map_wgrad=0).train()
+    assert sum(isinstance(m, SmallMapConv2d) for m in fast.modules()) == 20
+    assert not any(isinstance(m, SmallMapConv2d) for m in lib.modules())
+    x = torch.randn(6, 3, 64, 64)
+    yf, yl = fast(x), lib(x)
+    assert torch.equal(yf, yl)
+    g = torch.randn_like(yf)
+    yf.backward(g)
+    yl.backward(g)
+    lib_params = dict(lib.named_parameters())
+    took = [n for n, m in fast.net.named_modules() if isinstance(m, SmallMapConv2d)]
+    assert took and all(n.startswith(("layer", "conv1")) for n in took)
+    for name, p in fast.named_parameters():
+        ref = lib_params[name].grad
+        assert (p.grad - ref).abs().max() <= 1e-4 * ref.abs().max().clamp(min=1e-12), name
+    # the state dict is the library encoder's: a checkpoint written by either loads into the other
+    lib.load_state_dict(fast.state_dict())
+    fast.load_state_dict(lib.state_dict())
