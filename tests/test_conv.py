@@ -123,15 +123,29 @@ def test_an_encoder_trains_with_the_library_gradients():
     lib = ResNetEncoder("resnet18", small_map_wgrad=0).train()
     assert sum(isinstance(m, SmallMapConv2d) for m in fast.modules()) == 20
     assert not any(isinstance(m, SmallMapConv2d) for m in lib.modules())
+    took: dict[str, str] = {}
+    hooks = [
+        m.register_forward_hook(lambda mod, args, out, name=name: took.__setitem__(name, type(out.grad_fn).__name__))
+        for name, m in fast.net.named_modules()
+        if isinstance(m, SmallMapConv2d)
+    ]
     x = torch.randn(6, 3, 64, 64)
     yf, yl = fast(x), lib(x)
+    for h in hooks:
+        h.remove()
     assert torch.equal(yf, yl)
+    # only the last block works on 2 x 2 maps: its four 3 x 3 convolutions and its stride-2 shortcut
+    assert sorted(n for n, node in took.items() if node == GEMM_NODE) == [
+        "layer4.0.conv1",
+        "layer4.0.conv2",
+        "layer4.0.downsample.0",
+        "layer4.1.conv1",
+        "layer4.1.conv2",
+    ]
     g = torch.randn_like(yf)
     yf.backward(g)
     yl.backward(g)
     lib_params = dict(lib.named_parameters())
-    took = [n for n, m in fast.net.named_modules() if isinstance(m, SmallMapConv2d)]
-    assert took and all(n.startswith(("layer", "conv1")) for n in took)
     for name, p in fast.named_parameters():
         ref = lib_params[name].grad
         assert (p.grad - ref).abs().max() <= 1e-4 * ref.abs().max().clamp(min=1e-12), name

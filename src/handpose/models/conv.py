@@ -4,8 +4,8 @@ On the CPU, PyTorch runs a convolution's backward pass through oneDNN. For maps 
 ResNet block at the default 64 px crops works on 2 × 2 maps — oneDNN's backward-*weights* kernel is several times
 slower than the matrix product it amounts to: measured on a 2-vCPU AMD EPYC (AVX2, fp32, batch 32, channels-last),
 a 512 → 512 3 × 3 convolution on 2 × 2 maps takes 40 ms forward + backward through the library and 16 ms with the
-weight gradient as one product; the ResNet-18 stage-I step goes from 353 to 291 ms (``python -m handpose.bench
---only precision.prior`` measures it per stage, ``small_map_wgrad``).
+weight gradient as one product; a default stage-I step (ResNet-18) takes 0.81× as long (360 → 290 ms;
+``python -m handpose.bench --only precision`` measures it per stage, figures ``precision.<stage>.small_map_wgrad``).
 
 :class:`SmallMapConv2d` keeps everything else of :class:`torch.nn.Conv2d`: the forward pass and the input gradient
 are the library's own calls, the parameters and their names are the same (checkpoints load either way), and the
