@@ -5,8 +5,9 @@ weights: null
 head_hidden: 1024
 dropout: 0.0
 # Encoder convolutions whose output map has at most this many positions (H x W) compute their weight gradient as
-# one matrix product on the CPU in fp32: the same gradient as the library's (to float rounding), 2-4x faster than
-# oneDNN's kernel on the 2 x 2 maps of the last block at 64 px crops; 0 keeps the library's kernel everywhere.
+# one matrix product on the CPU in fp32: the same gradient as the library's (to float rounding); on the 2 x 2 maps
+# of the last block at 64 px crops about 5x faster than oneDNN's kernel (the convolution's forward + backward 2-2.5x);
+# 0 keeps the library's kernel everywhere.
 small_map_wgrad: 4
 # Stage II deformation: "gcn" (residual graph network, the paper) or "fc" (ablation).
 deformation: gcn

@@ -20,7 +20,8 @@ class ResNetEncoder(nn.Module):
             for random initialisation (the paper's setting and the default; nothing is downloaded).
         small_map_wgrad: convolutions whose output map has at most this many positions (H × W) compute their weight
             gradient as one matrix product on the CPU in fp32 (:mod:`handpose.models.conv`: oneDNN's kernel is
-            several times slower there); 0 keeps the library's kernel everywhere. Values and parameters are the same.
+            several times slower there); 0 keeps the library's kernel everywhere. The parameters are the same, the
+            gradients equal to float rounding.
     """
 
     def __init__(

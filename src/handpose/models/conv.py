@@ -25,8 +25,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 #: Default threshold: output maps of at most this many positions take the matrix-product weight gradient. At 2 × 2
-#: (4 positions) it was 2–4× faster than oneDNN's kernel for 256–512 channels on the machine above; at 4 × 4 (16)
-#: the two were level, and for 64 channels at 4 × 4 the library was faster.
+#: (4 positions) a convolution's forward + backward was 1.4× (256 channels) to 2–2.5× (512 channels) faster with it
+#: on the machine above; at 4 × 4 (16) the two were level for 256–512 channels, and for 64 channels the library was
+#: faster.
 DEFAULT_MAX_POSITIONS = 4
 
 
