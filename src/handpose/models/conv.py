@@ -40,7 +40,6 @@ class _GemmWeightGradConv(torch.autograd.Function):
     ) -> Tensor:
         ctx.save_for_backward(x, weight)
         ctx.conf = (stride, padding, dilation)
-        ctx.has_bias = bias is not None
         return F.conv2d(x, weight, bias, stride, padding, dilation)
 
     @staticmethod
@@ -71,7 +70,7 @@ class _GemmWeightGradConv(torch.autograd.Function):
             grad_w = grad_w.reshape(weight.shape)
             if weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous():
                 grad_w = grad_w.contiguous(memory_format=torch.channels_last)  # the parameter's own layout
-        if ctx.has_bias and ctx.needs_input_grad[2]:
+        if ctx.needs_input_grad[2]:  # False where there is no bias
             grad_b = grad_out.sum(dim=(0, 2, 3))
         return grad_x, grad_w, grad_b, None, None, None
 
