@@ -14,7 +14,8 @@ from handpose.models.conv import SmallMapConv2d, output_positions, use_small_map
 GEMM_NODE = "_GemmWeightGradConvBackward"
 
 # (in, out, kernel, stride, padding, dilation, input side, bias): the 2 x 2 maps of ResNet-18's last block at 64 px,
-# its stride-2 entry and 1 x 1 shortcut, a dilated kernel and a biased one, and a 3 x 3 output (9 positions).
+# its stride-2 entry and 1 x 1 shortcut, a dilated kernel and a biased one, a 3 x 3 output (9 positions), and a
+# kernel, stride, padding and dilation that differ between height and width.
 CASES = [
     (16, 24, 3, 1, 1, 1, 2, False),
     (12, 24, 3, 2, 1, 1, 4, False),
@@ -22,10 +23,14 @@ CASES = [
     (8, 8, 3, 1, 2, 2, 2, False),
     (8, 6, 3, 1, 1, 1, 2, True),
     (8, 6, 3, 1, 1, 1, 3, True),
+    (8, 6, (3, 1), (1, 2), (1, 0), (2, 1), 4, False),
 ]
 
+# (weights, input) memory layouts: the encoder's (both channels-last), the contiguous one, and the two mixed ones.
+LAYOUTS = [(True, True), (False, False), (True, False), (False, True)]
 
-def _pair(case, channels_last):
+
+def _pair(case, weights_cl, input_cl=None):
     cin, cout, k, s, p, d, side, bias = case
     torch.manual_seed(0)
     ref = nn.Conv2d(cin, cout, k, s, p, d, bias=bias)
@@ -33,16 +38,17 @@ def _pair(case, channels_last):
     fast[0].load_state_dict(ref.state_dict())
     use_small_map_wgrad(fast, max_positions=16)
     x = torch.randn(5, cin, side, side)
-    if channels_last:
+    if weights_cl:
         ref, fast = ref.to(memory_format=torch.channels_last), fast.to(memory_format=torch.channels_last)
+    if weights_cl if input_cl is None else input_cl:
         x = x.contiguous(memory_format=torch.channels_last)
     return ref, fast[0], x
 
 
-@pytest.mark.parametrize("channels_last", [False, True])
+@pytest.mark.parametrize("layouts", LAYOUTS, ids=lambda t: f"weights{'_cl' if t[0] else ''}-input{'_cl' if t[1] else ''}")
 @pytest.mark.parametrize("case", CASES)
-def test_the_gradients_are_the_library_convolutions(case, channels_last):
-    ref, fast, x = _pair(case, channels_last)
+def test_the_gradients_are_the_library_convolutions(case, layouts):
+    ref, fast, x = _pair(case, *layouts)
     xr, xf = x.clone().requires_grad_(), x.clone().requires_grad_()
     yr, yf = ref(xr), fast(xf)
     assert type(yf.grad_fn).__name__ == GEMM_NODE  # the fast path was taken

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from handpose.stages import AdversarialStage, GeneratorStage
+from handpose.stages.base import adam
 from tests.helpers import random_batch
 
 SMALL = {"image_size": 64, "deformation_options": {"hidden": 32, "num_blocks": 2, "feature_reduce": 16}}
@@ -238,35 +239,72 @@ def test_freeze_prior_keeps_the_prior_bit_identical_through_a_fit(tmp_path, free
 
 @pytest.mark.parametrize("channels_last", [False, True])
 def test_the_stages_adam_gives_the_per_parameter_loops_values(channels_last):
-    """The stages build Adam with its multi-tensor update (``handpose.stages.base.adam``) for speed on the CPU; its
-    steps equal the default per-parameter loop's bit for bit, for both parameter groups of stage II (the deformation
-    at its own rate), with weight decay, for channels-last encoder weights, and for the critic's optimiser."""
+    """The stages build Adam with its fused update (``handpose.stages.base.adam``) for speed on the CPU; on the same
+    gradients its steps equal the default per-parameter loop's to float rounding (a wrong element or sign would be
+    off by about the learning rate, 1e-3), for both parameter groups of stage II (the deformation at its own rate), with weight decay, for
+    channels-last encoder weights, and for the critic's optimiser."""
     stage = AdversarialStage(**SMALL, deformation_lr=3e-3, weight_decay=1e-4,
                              critic_options={"hidden": 32, "kcs_hidden": 32, "feature_hidden": 32})  # fmt: skip
     if channels_last:
         stage.prior = stage.prior.to(memory_format=torch.channels_last)
     twin = copy.deepcopy(stage)
     mine = [stage._generator_optimizer(), stage._critic_optimizer()]
-    assert all(opt.defaults["foreach"] is True for opt in mine)
+    assert all(opt.defaults["fused"] is True for opt in mine)
     loops = []
     for opt, params in zip(mine, (twin.generator_parameters(), list(twin.critic.parameters()))):
-        groups = [{**{k: v for k, v in g.items() if k != "params"}, "foreach": False} for g in opt.param_groups]
+        groups = [{**{k: v for k, v in g.items() if k != "params"}, "foreach": False, "fused": False}
+                  for g in opt.param_groups]
         if len(groups) == 2:  # stage II's two groups: the prior's parameters first, then the deformation's
             n = len(opt.param_groups[0]["params"])
             groups[0]["params"], groups[1]["params"] = params[:n], params[n:]
         else:
             groups[0]["params"] = params
         loops.append(torch.optim.Adam(groups))
+    pairs = list(zip(stage.named_parameters(), twin.parameters()))
     for step in range(3):
+        # Both sides step on the same gradients (the stage's own), so the comparison is of the updates alone: fed
+        # back through their own forward passes, rounding-level differences would grow step by step (Adam turns a
+        # near-zero gradient's sign into a step of about the learning rate).
+        for opt in mine + loops:
+            opt.zero_grad()
         batch = _batch(seed=step)
-        for module, opts in ((stage, mine), (twin, loops)):
-            for opt in opts:
-                opt.zero_grad()
-            pred = module(batch["image"])
-            score = module.critic(pred.joints3d, pred.prior.features.detach())
-            loss = (pred.joints3d - batch["joints3d"]).square().mean() + score.mean()
-            loss.backward()
-            for opt in opts:
-                opt.step()
-    for (name, a), b in zip(stage.named_parameters(), twin.parameters()):
-        assert torch.equal(a, b), name
+        pred = stage(batch["image"])
+        score = stage.critic(pred.joints3d, pred.prior.features.detach())
+        ((pred.joints3d - batch["joints3d"]).square().mean() + score.mean()).backward()
+        for (_, a), b in pairs:
+            b.grad = None if a.grad is None else a.grad.clone()
+        for opt in mine + loops:
+            opt.step()
+        for (name, a), b in pairs:
+            assert a.stride() == b.stride(), name
+            torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7, msg=f"{name} after step {step}")
+
+
+def test_the_fused_adam_steps_right_when_a_gradient_or_state_has_another_layout():
+    """The fused CPU kernel of torch 2.14 walks storage order, so a channels-last weight with a contiguous gradient
+    (or Adam state loaded in the other layout) got wrong steps; the stages' ``adam`` copies such tensors into the
+    parameter's layout first. Checked against the per-parameter loop, which indexes by element."""
+    gen = torch.Generator().manual_seed(0)
+    weight = torch.randn(8, 4, 3, 3, generator=gen).contiguous(memory_format=torch.channels_last)
+    grads = [torch.randn(8, 4, 3, 3, generator=gen) for _ in range(3)]
+    mine, ref = torch.nn.Parameter(weight.clone()), torch.nn.Parameter(weight.clone())
+    opt, loop = adam([mine], lr=0.1), torch.optim.Adam([ref], lr=0.1, foreach=False)
+    assert opt.defaults["fused"] is True
+    for i, g in enumerate(grads):
+        mine.grad, ref.grad = g.contiguous(), g.clone()
+        assert mine.grad.stride() != mine.stride()  # the case that went wrong: the layouts really differ
+        if i == 1:  # state as a checkpoint of the other layout would load it
+            for key in ("exp_avg", "exp_avg_sq"):
+                opt.state[mine][key] = opt.state[mine][key].contiguous()
+                assert opt.state[mine][key].stride() != mine.stride()
+        opt.step()
+        loop.step()
+        torch.testing.assert_close(mine.detach(), ref.detach(), rtol=1e-5, atol=1e-6)
+    assert mine.stride() == weight.stride()  # the parameter keeps its own layout
+
+
+def test_the_stages_adam_falls_back_to_the_multi_tensor_update_off_cpu_and_cuda():
+    """A device the fused kernel does not cover (the meta device stands in for one) gets the multi-tensor update."""
+    param = torch.nn.Parameter(torch.empty(4, 3, device="meta"))
+    opt = adam([param], lr=1e-3)
+    assert opt.defaults["foreach"] is True and not opt.defaults["fused"]

@@ -15,8 +15,9 @@ and the renderer's rasteriser vs a whole synthetic sample.
 * ``pieces.render``: ``render_mesh`` alone vs a complete synthetic sample (pose, background, raster, shading, noise)
   at the configured render size, one process.
 * ``pieces.adam.<stage>``: the optimiser step(s) of one training batch with the stage's Adam as it builds it (the
-  multi-tensor ``foreach`` update, :func:`~handpose.stages.base.adam`) vs the same optimisers with PyTorch's CPU
-  default, the per-parameter loop; same parameters, gradients and state (the values are the same, a test checks).
+  fused update with its layout guard, :func:`~handpose.stages.base.adam`) vs the same optimisers with the
+  multi-tensor ``foreach`` update, and (in the notes) PyTorch's CPU default, the per-parameter loop; same
+  parameters, gradients and state (the values agree to float rounding, a test checks).
 """
 
 from __future__ import annotations
@@ -458,16 +459,28 @@ def run_render(ctx: Context) -> list[dict[str, Any]]:
 
 
 # ----------------------------------------------------------------------------------------------------------------
-# Adam: multi-tensor vs per-parameter update
+# Adam: the stages' fused update vs the multi-tensor and per-parameter ones
 # ----------------------------------------------------------------------------------------------------------------
 
+#: The three ways ``torch.optim.Adam`` updates: (figure side, group settings).
+ADAM_UPDATES = {
+    "fused": {"fused": True, "foreach": False},
+    "foreach": {"fused": False, "foreach": True},
+    "loop": {"fused": False, "foreach": False},
+}
 
-def _with_foreach(opt: torch.optim.Optimizer, foreach: bool) -> torch.optim.Optimizer:
-    """A copy of ``opt`` on the same parameters with its state, ``foreach`` set as given."""
-    twin = type(opt)([dict(g) for g in opt.param_groups])
+
+def _with_update(opt: torch.optim.Optimizer, update: str) -> torch.optim.Optimizer:
+    """A copy of ``opt`` on the same parameters with its state, its update set to ``update`` (:data:`ADAM_UPDATES`),
+    and the layout guard of :func:`handpose.stages.base.adam` where it is fused."""
+    from handpose.stages.base import match_layouts
+
+    twin = type(opt)([{**g, **ADAM_UPDATES[update]} for g in opt.param_groups], **ADAM_UPDATES[update])
     twin.load_state_dict(opt.state_dict())
     for group in twin.param_groups:
-        group["foreach"] = foreach
+        group.update(ADAM_UPDATES[update])
+    if update == "fused":
+        twin.register_step_pre_hook(match_layouts)
     return twin
 
 
@@ -479,8 +492,7 @@ def run_adam(ctx: Context, stage: str) -> list[dict[str, Any]]:
     loop = common.PlainLoop(module, common.precision_of(cfg, stage))
     loop.step(batches[0])  # gradients and optimiser state, as after a first step
     steps = [int(module.hparams.n_critic) if i else 1 for i in range(len(loop.optimizers))]  # stage III: n_critic
-    sides = {name: [_with_foreach(o, foreach) for o in loop.optimizers] for name, foreach in
-             (("foreach", True), ("loop", False))}  # fmt: skip
+    sides = {name: [_with_update(o, name) for o in loop.optimizers] for name in ADAM_UPDATES}
 
     def stepper(opts: list[torch.optim.Optimizer]) -> Any:
         return lambda: [o.step() for o, n in zip(opts, steps) for _ in range(n)]
@@ -494,13 +506,19 @@ def run_adam(ctx: Context, stage: str) -> list[dict[str, Any]]:
         figure(
             ctx,
             f"pieces.adam.{stage}",
-            f"stage {stage}: Adam's multi-tensor (foreach) update vs the per-parameter loop",
-            timed_side("foreach=True (the stages' optimisers)", times["foreach"], "ms/batch"),
-            timed_side("foreach=False (PyTorch's CPU default)", times["loop"], "ms/batch"),
+            f"stage {stage}: Adam's fused update (the stages' optimisers) vs the multi-tensor (foreach) update",
+            timed_side("fused=True with the layout guard (the stages' optimisers)", times["fused"], "ms/batch"),
+            timed_side("foreach=True (the stages' update before 2026-12-23)", times["foreach"], "ms/batch"),
             repeats,
-            "optimiser time per training batch, foreach / per-parameter loop",
+            "optimiser time per training batch, fused / foreach",
             "lower",
             settings=settings,
+            notes=[
+                (
+                    f"per-parameter loop (PyTorch's CPU default): {median(times['loop']):.1f} ms/batch; fused "
+                    f"{median(times['fused']) / median(times['loop']):.3f}× of it"
+                )
+            ],
             warmup=warmup,
             unit_id=f"pieces.adam.{stage}",
         )
@@ -512,6 +530,6 @@ UNITS = [
     Unit("pieces.hand_model", run_hand_model, "HandModel vs smplx.MANO"),
     Unit("pieces.critic_vs_generator", run_critic_vs_generator, "stage III critic update vs generator update"),
     Unit("pieces.render", run_render, "renderer: rasteriser vs complete sample"),
-    *[Unit(f"pieces.adam.{s}", lambda ctx, s=s: run_adam(ctx, s), f"stage {s}: Adam foreach vs per-parameter loop")
+    *[Unit(f"pieces.adam.{s}", lambda ctx, s=s: run_adam(ctx, s), f"stage {s}: Adam fused vs foreach")
       for s in common.STAGES],  # fmt: skip
 ]

@@ -62,17 +62,36 @@ class _GemmWeightGradConv(torch.autograd.Function):
                 [True, False, False],
             )[0]
         if ctx.needs_input_grad[1]:
-            batch, out_channels = x.shape[0], weight.shape[0]
-            cols = F.unfold(x, weight.shape[2:], dilation, padding, stride)  # (B, C·kh·kw, L)
-            g = grad_out.reshape(batch, out_channels, -1)  # (B, O, L)
-            # Σ_b g_b · cols_bᵀ as one (O, B·L) × (B·L, C·kh·kw) product.
-            grad_w = g.transpose(0, 1).reshape(out_channels, -1) @ cols.transpose(1, 2).reshape(-1, cols.shape[1])
-            grad_w = grad_w.reshape(weight.shape)
             if weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous():
-                grad_w = grad_w.contiguous(memory_format=torch.channels_last)  # the parameter's own layout
+                grad_w = _weight_grad_channels_last(grad_out, x, weight.shape, stride, padding, dilation)
+            else:
+                batch, out_channels = x.shape[0], weight.shape[0]
+                cols = F.unfold(x, weight.shape[2:], dilation, padding, stride)  # (B, C·kh·kw, L)
+                g = grad_out.reshape(batch, out_channels, -1)  # (B, O, L)
+                # Σ_b g_b · cols_bᵀ as one (O, B·L) × (B·L, C·kh·kw) product.
+                grad_w = g.transpose(0, 1).reshape(out_channels, -1) @ cols.transpose(1, 2).reshape(-1, cols.shape[1])
+                grad_w = grad_w.reshape(weight.shape)
         if ctx.needs_input_grad[2]:  # False where there is no bias
             grad_b = grad_out.sum(dim=(0, 2, 3))
         return grad_x, grad_w, grad_b, None, None, None
+
+
+def _weight_grad_channels_last(
+    grad_out: Tensor, x: Tensor, shape: torch.Size, stride: Any, padding: Any, dilation: Any
+) -> Tensor:
+    """The weight gradient of a channels-last weight of ``shape`` (O, C, kh, kw), computed in that layout: the input's
+    patches gathered as (B·L, kh·kw·C) rows (channels innermost, a cheap gather from a channels-last input), one
+    (O, B·L) × (B·L, kh·kw·C) product, and its (O, kh, kw, C) result viewed as (O, C, kh, kw) — channels-last strides
+    without a reordering copy of the weight-sized result (which took about as long as the product itself)."""
+    out_channels, channels, kh, kw = shape
+    (sh, sw), (ph, pw), (dh, dw) = stride, padding, dilation
+    ho, wo = grad_out.shape[-2:]
+    padded = F.pad(x, (pw, pw, ph, ph)) if ph or pw else x
+    # (B, C, Ho, Wo, kh_span, kw_span) windows as a view, then every dilation-th tap: (B, C, Ho, Wo, kh, kw).
+    windows = padded.unfold(2, dh * (kh - 1) + 1, sh).unfold(3, dw * (kw - 1) + 1, sw)[..., ::dh, ::dw]
+    cols = windows[:, :, :ho, :wo].permute(0, 2, 3, 4, 5, 1).reshape(-1, kh * kw * channels)  # (B·L, kh·kw·C)
+    g = grad_out.permute(0, 2, 3, 1).reshape(-1, out_channels)  # (B·L, O): a view for a channels-last grad_out
+    return (g.t() @ cols).view(out_channels, kh, kw, channels).permute(0, 3, 1, 2)
 
 
 def output_positions(conv: nn.Conv2d, height: int, width: int) -> int:

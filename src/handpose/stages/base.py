@@ -27,12 +27,51 @@ from handpose.models.prior import PriorNet, PriorOutput
 log = logging.getLogger(__name__)
 
 
+#: Device types whose parameters get Adam's fused update (one kernel over every tensor); others the multi-tensor one.
+FUSED_DEVICES = ("cpu", "cuda")
+
+#: Adam's state tensors that are updated element by element beside the parameter (and so must share its layout).
+_ADAM_STATE = ("exp_avg", "exp_avg_sq", "max_exp_avg_sq")
+
+
 def adam(params: Any, **kwargs: Any) -> torch.optim.Adam:
-    """``torch.optim.Adam`` with its multi-tensor (``foreach``) update, which PyTorch picks by itself only for CUDA
-    tensors: on the CPU one call for all tensors instead of one per parameter, the same values as the per-parameter
-    loop (tested). Not the ``fused`` update: in torch 2.14 on the CPU it gives wrong steps when a gradient's memory
-    layout differs from its parameter's (channels-last convolution weights)."""
-    return torch.optim.Adam(params, foreach=True, **kwargs)
+    """``torch.optim.Adam`` with its fused update (one kernel over all tensors, the same values as the per-parameter
+    loop to float rounding; tested) where every parameter is on a CPU or CUDA device, its multi-tensor (``foreach``)
+    update elsewhere — PyTorch itself would pick the per-parameter loop on the CPU.
+
+    The fused kernel walks a parameter, its gradient and its state in storage order, so in torch 2.14 on the CPU it
+    updates the wrong elements when a gradient's memory layout differs from its parameter's (a channels-last weight
+    with a contiguous gradient gets steps of the wrong sign, silently; pytorch/pytorch#106951). Autograd normally
+    gives a gradient its parameter's layout, but not always (a gradient set or accumulated by hand, state loaded from
+    a checkpoint of the other layout): a step pre-hook (:func:`match_layouts`) copies any gradient or state tensor
+    whose strides differ from its parameter's into the parameter's layout before every step."""
+    params = list(params)
+    tensors = [p for g in params for p in (g["params"] if isinstance(g, dict) else [g])]
+    fused = bool(tensors) and all(p.device.type in FUSED_DEVICES and p.is_floating_point() for p in tensors)
+    opt = torch.optim.Adam(params, **({"fused": True} if fused else {"foreach": True}), **kwargs)
+    if fused:
+        opt.register_step_pre_hook(match_layouts)
+    return opt
+
+
+def match_layouts(optimizer: torch.optim.Optimizer, *_: Any) -> None:
+    """Give every gradient and Adam state tensor of ``optimizer`` its parameter's memory layout (strides), copying
+    only those that differ; see :func:`adam`. A step pre-hook (``register_step_pre_hook``)."""
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            if p.grad is not None and not _same_layout(p.grad, p):
+                p.grad = torch.empty_like(p).copy_(p.grad)
+            state = optimizer.state.get(p)
+            for key in _ADAM_STATE if state else ():
+                value = state.get(key)
+                if value is not None and not _same_layout(value, p):
+                    state[key] = torch.empty_like(p).copy_(value)
+
+
+def _same_layout(a: Tensor, b: Tensor) -> bool:
+    """Whether ``a`` and ``b`` (same shape) hold their elements in the same storage order: equal strides on every
+    dimension longer than one (a dimension of length one has no order, and its stride is arbitrary)."""
+    return all(sa == sb for sa, sb, n in zip(a.stride(), b.stride(), b.shape) if n > 1)
 
 
 @dataclass
