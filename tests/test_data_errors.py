@@ -137,6 +137,9 @@ class _DeadPool:
     def __exit__(self, *exc) -> None:
         return None
 
+    def shutdown(self, *args, **kwargs) -> None:
+        return None
+
     def submit(self, fn, *args):
         from concurrent.futures import Future
         from concurrent.futures.process import BrokenProcessPool
@@ -148,6 +151,72 @@ class _DeadPool:
         else:
             fut.set_exception(BrokenProcessPool("A process in the process pool was terminated abruptly"))
         return fut
+
+
+class _InlinePool:
+    """A ``ProcessPoolExecutor`` stand-in that runs every task at once in this process and counts itself."""
+
+    made: list[_InlinePool] = []
+
+    def __init__(self, *args, **kwargs) -> None:
+        self.tasks, self.shut = 0, False
+        _InlinePool.made.append(self)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.shutdown()
+
+    def shutdown(self, *args, **kwargs) -> None:
+        self.shut = True
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        assert not self.shut, "a task was submitted to a pool that was already shut down"
+        fut: Future = Future()
+        self.tasks += 1
+        fut.set_result(fn(*args))
+        return fut
+
+
+def test_the_data_module_renders_its_splits_with_one_pool_of_workers(tmp_path, monkeypatch):
+    """``prepare_data`` renders train, val and test one after the other through one pool (the workers' start-up paid
+    once), shut down when it is done; a render outside that block starts and shuts its own."""
+    import concurrent.futures
+
+    monkeypatch.setattr(synthetic, "_CHUNK", 1)
+    monkeypatch.setattr(synthetic, "spawn_blocker", lambda: None)
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", _InlinePool)
+    monkeypatch.setattr(_InlinePool, "made", [])
+    options = {**TINY, "render_workers": 2}
+    dm = HandDataModule(name="synthetic", root=str(tmp_path), num_workers=0, reader_options=options,
+                        num_samples={"train": 4, "val": 3, "test": 3})  # fmt: skip
+    dm.prepare_data()
+    (pool,) = _InlinePool.made
+    assert pool.tasks == 4 + 3 + 3 and pool.shut
+    assert not synthetic._SHARED_POOLS  # the block is closed
+    for split, n in (("train", 4), ("val", 3), ("test", 3)):
+        assert len(read_records("synthetic", str(tmp_path), split, num_samples=n, **options)) == n  # cached
+    read_records("synthetic", str(tmp_path), "val", num_samples=6, **options)  # 3 more, outside the block
+    assert len(_InlinePool.made) == 2 and _InlinePool.made[1].tasks == 3 and _InlinePool.made[1].shut
+
+
+def test_a_shared_pool_whose_workers_died_is_not_reused(tmp_path, monkeypatch, caplog):
+    import concurrent.futures
+
+    monkeypatch.setattr(synthetic, "_CHUNK", 1)
+    monkeypatch.setattr(synthetic, "spawn_blocker", lambda: None)
+    monkeypatch.setattr(_InlinePool, "made", [])
+    with synthetic.shared_render_pool(), caplog.at_level(logging.WARNING, logger=synthetic.__name__):
+        monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", _DeadPool)
+        assert len(read_records("synthetic", str(tmp_path), "val", num_samples=4, render_workers=2, **TINY)) == 4
+        assert any("worker process died" in r.getMessage() for r in caplog.records)
+        monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", _InlinePool)
+        assert len(read_records("synthetic", str(tmp_path), "test", num_samples=3, render_workers=2, **TINY)) == 3
+    (pool,) = _InlinePool.made  # a new pool after the broken one, not the dead one again
+    assert pool.tasks == 3 and pool.shut
 
 
 def test_dead_workers_fall_back_to_one_process(tmp_path, monkeypatch, caplog):

@@ -17,6 +17,7 @@ from handpose.data.record import DatasetError, HandRecord
 from handpose.data.registry import read_records
 from handpose.data.sample import AugmentConfig, SampleBuilder
 from handpose.data.sampler import EpochSeededSampler, SeededSamples
+from handpose.data.synthetic import shared_render_pool
 
 log = logging.getLogger(__name__)
 
@@ -180,16 +181,18 @@ class HandDataModule(L.LightningDataModule):
             ) from e
 
     def prepare_data(self) -> None:
-        # Rank 0 only: render the synthetic cache once so DDP ranks never write it concurrently.
+        # Rank 0 only: render the synthetic cache once so DDP ranks never write it concurrently. The splits share one
+        # pool of render processes (their start-up paid once, not per split).
         hp = self.hparams
-        if hp.name == "synthetic":
-            for role in ("train", "val", "test"):
-                split = hp.get(f"{role}_split")
-                if split:
-                    self._main_records(split, f"data.{role}_split")
-        for i, extra in enumerate(hp.mix or []):
-            if isinstance(extra, Mapping) and extra.get("name") == "synthetic":
-                self._mix_records(extra, i)
+        with shared_render_pool():
+            if hp.name == "synthetic":
+                for role in ("train", "val", "test"):
+                    split = hp.get(f"{role}_split")
+                    if split:
+                        self._main_records(split, f"data.{role}_split")
+            for i, extra in enumerate(hp.mix or []):
+                if isinstance(extra, Mapping) and extra.get("name") == "synthetic":
+                    self._mix_records(extra, i)
 
     def _splits(self) -> list[str]:
         hp = self.hparams

@@ -27,6 +27,7 @@ place), and a cache that a killed or older run left unreadable or incomplete is 
 from __future__ import annotations
 
 import ast
+import contextlib
 import hashlib
 import json
 import logging
@@ -35,6 +36,7 @@ import os
 import sys
 import threading
 import tokenize
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from types import FrameType
@@ -534,15 +536,22 @@ def _render_parallel(
         log.warning("synthetic %s: %s (%s: %s); rendering the remaining %d samples in this one process",
                     split, what, type(exc).__name__, str(exc).splitlines()[0] if str(exc) else "", left)  # fmt: skip
 
+    shared = _SHARED_POOLS[-1] if _SHARED_POOLS else None
+    pool = shared.get(workers) if shared is not None else None
+    if pool is None:
+        try:
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+        except (OSError, ImportError, NotImplementedError, RuntimeError, AssertionError, ValueError) as exc:
+            fall_back(exc, f"{workers} worker processes cannot be created here")
+            return
+        if shared is not None:
+            shared[workers] = pool
+    broken = False
     try:
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
-    except (OSError, ImportError, NotImplementedError, RuntimeError, AssertionError, ValueError) as exc:
-        fall_back(exc, f"{workers} worker processes cannot be created here")
-        return
-    with pool:
         try:
             futures = {pool.submit(_render_chunk, split_dir, config, split, idx): i for i, idx in enumerate(chunks)}
         except (BrokenProcessPool, OSError, RuntimeError, AssertionError) as exc:
+            broken = True
             fall_back(exc, "worker processes cannot start here")
             return
         try:
@@ -551,9 +560,35 @@ def _render_parallel(
                 results[i] = fut.result()
                 bar.update(len(chunks[i]))
         except BrokenProcessPool as exc:
+            broken = True
             fall_back(exc, "a worker process died before finishing")
             for fut in futures:
                 fut.cancel()
+    finally:
+        if shared is None or broken:  # a pool of its own, or a shared one that broke: shut it (not reused)
+            if shared is not None:
+                shared.pop(workers, None)
+            pool.shutdown()
+
+
+#: The innermost :func:`shared_render_pool` block's pools, by worker count (a stack: blocks may nest).
+_SHARED_POOLS: list[dict[int, Any]] = []
+
+
+@contextlib.contextmanager
+def shared_render_pool() -> Iterator[None]:
+    """Within this block, the parallel renders of one worker count share one pool of worker processes (started on
+    first need, shut down when the block ends) instead of each starting its own. Splits rendered one after the
+    other — train, val, test, as the data module prepares them — then pay the workers' start-up (a spawned process
+    imports torch and builds the generator, several seconds) once instead of once per split."""
+    pools: dict[int, Any] = {}
+    _SHARED_POOLS.append(pools)
+    try:
+        yield
+    finally:
+        _SHARED_POOLS.remove(pools)
+        for pool in pools.values():
+            pool.shutdown()
 
 
 def read(
