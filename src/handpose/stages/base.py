@@ -39,12 +39,12 @@ def adam(params: Any, **kwargs: Any) -> torch.optim.Adam:
     loop to float rounding; tested) where every parameter is on a CPU or CUDA device, its multi-tensor (``foreach``)
     update elsewhere — PyTorch itself would pick the per-parameter loop on the CPU.
 
-    The fused kernel walks a parameter, its gradient and its state in storage order, so in torch 2.14 on the CPU it
-    updates the wrong elements when a gradient's memory layout differs from its parameter's (a channels-last weight
-    with a contiguous gradient gets steps of the wrong sign, silently; pytorch/pytorch#106951). Autograd normally
-    gives a gradient its parameter's layout, but not always (a gradient set or accumulated by hand, state loaded from
-    a checkpoint of the other layout): a step pre-hook (:func:`match_layouts`) copies any gradient or state tensor
-    whose strides differ from its parameter's into the parameter's layout before every step."""
+    In torch 2.14 the fused CPU kernel updates the wrong elements when a gradient's memory layout differs from its
+    parameter's (measured: a channels-last weight with a contiguous gradient gets steps of the wrong sign, silently,
+    where older releases refused the case, pytorch/pytorch#106951). Autograd normally gives a gradient its
+    parameter's layout, but not always (a gradient set or accumulated by hand, state loaded from a checkpoint of the
+    other layout): a step pre-hook (:func:`match_layouts`) copies any gradient or state tensor whose storage order
+    differs from its parameter's into the parameter's layout before every step."""
     params = list(params)
     tensors = [p for g in params for p in (g["params"] if isinstance(g, dict) else [g])]
     fused = bool(tensors) and all(p.device.type in FUSED_DEVICES and p.is_floating_point() for p in tensors)
