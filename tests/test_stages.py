@@ -177,6 +177,22 @@ def test_stage3_resume_restores_both_optimisers_and_the_schedule(tmp_path):
     assert (resumed.critic_steps, resumed.generator_steps) == (16, 8)
 
 
+@pytest.mark.parametrize("precision", ["32-true", "bf16-mixed"])
+def test_stage3_fits_in_each_precision_with_the_update_that_allows_its_clipping(tmp_path, precision):
+    """Stage III clips its gradients every step; Lightning's mixed-precision plugins refuse to clip for a fused
+    optimiser, so under them the stages build the multi-tensor update, and the fused one in full precision."""
+    torch.manual_seed(0)
+    stage = AdversarialStage(**SMALL, critic_options={"hidden": 32, "kcs_hidden": 32, "feature_hidden": 32})
+    assert stage.hparams.gradient_clip > 0  # the clipping that the mixed-precision plugins refuse for fused updates
+    trainer = L.Trainer(accelerator="cpu", max_steps=4, precision=precision, logger=False, enable_progress_bar=False,
+                        enable_model_summary=False, enable_checkpointing=False, num_sanity_val_steps=0,
+                        limit_val_batches=0, default_root_dir=tmp_path)  # fmt: skip
+    trainer.fit(stage, datamodule=_TinyData(n=2))
+    fused = precision == "32-true"
+    assert [bool(o.defaults["fused"]) for o in trainer.optimizers] == [fused, fused]
+    assert stage.generator_steps == 2 and stage.critic_steps == 2 * stage.hparams.n_critic
+
+
 def test_nan_loss_is_skipped_then_fatal():
     stage = AdversarialStage(**SMALL, max_bad_steps=2)
     nan = torch.tensor(float("nan"))

@@ -169,6 +169,7 @@ class PlainLoop:
         self.device = torch.device(device)
         self.dtype = autocast_dtype(precision)
         self.adversarial = isinstance(module, AdversarialStage)
+        module.precision_without_trainer = precision  # the optimisers the run would build (handpose.stages.base.adam)
         gen = module._generator_optimizer()
         if self.adversarial:
             crit = module._critic_optimizer()

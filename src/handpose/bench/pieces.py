@@ -506,9 +506,9 @@ def run_adam(ctx: Context, stage: str) -> list[dict[str, Any]]:
         figure(
             ctx,
             f"pieces.adam.{stage}",
-            f"stage {stage}: Adam's fused update (the stages' optimisers) vs the multi-tensor (foreach) update",
-            timed_side("fused=True with the layout guard (the stages' optimisers)", times["fused"], "ms/batch"),
-            timed_side("foreach=True (the stages' update before 2026-12-23)", times["foreach"], "ms/batch"),
+            f"stage {stage}: Adam's fused update (the stages' in fp32) vs the multi-tensor (foreach) update",
+            timed_side("fused=True with the layout guard (the stages' update, fp32)", times["fused"], "ms/batch"),
+            timed_side("foreach=True (the stages' update under mixed precision)", times["foreach"], "ms/batch"),
             repeats,
             "optimiser time per training batch, fused / foreach",
             "lower",

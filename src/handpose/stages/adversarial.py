@@ -85,7 +85,8 @@ class AdversarialStage(GeneratorStage):
         return max(self.bad_steps_by_optimizer.values())
 
     def _critic_optimizer(self) -> torch.optim.Optimizer:
-        return adam(self.critic.parameters(), lr=self.hparams.critic_lr, betas=tuple(self.hparams.critic_betas))
+        return adam(self.critic.parameters(), self.mixed_precision(), lr=self.hparams.critic_lr,
+                    betas=tuple(self.hparams.critic_betas))  # fmt: skip
 
     def configure_optimizers(self) -> Any:
         gen = self._generator_optimizer()

@@ -34,10 +34,15 @@ FUSED_DEVICES = ("cpu", "cuda")
 _ADAM_STATE = ("exp_avg", "exp_avg_sq", "max_exp_avg_sq")
 
 
-def adam(params: Any, **kwargs: Any) -> torch.optim.Adam:
+def adam(params: Any, mixed_precision: bool = False, **kwargs: Any) -> torch.optim.Adam:
     """``torch.optim.Adam`` with its fused update (one kernel over all tensors, the same values as the per-parameter
-    loop to float rounding; tested) where every parameter is on a CPU or CUDA device, its multi-tensor (``foreach``)
-    update elsewhere — PyTorch itself would pick the per-parameter loop on the CPU.
+    loop to float rounding; tested) where every parameter is on a CPU or CUDA device and training is not under a
+    mixed-precision plugin, its multi-tensor (``foreach``) update otherwise — PyTorch itself would pick the
+    per-parameter loop on the CPU.
+
+    ``mixed_precision``: the stage trains under Lightning's ``16-mixed`` or ``bf16-mixed`` plugin, whose gradient
+    clipping refuses a fused optimiser ("does not allow for gradient clipping because it performs unscaling of
+    gradients internally"; stage III clips every step), so the update is the multi-tensor one there.
 
     In torch 2.14 the fused CPU kernel updates the wrong elements when a gradient's memory layout differs from its
     parameter's (measured: a channels-last weight with a contiguous gradient gets steps of the wrong sign, silently,
@@ -47,7 +52,8 @@ def adam(params: Any, **kwargs: Any) -> torch.optim.Adam:
     differs from its parameter's into the parameter's layout before every step."""
     params = list(params)
     tensors = [p for g in params for p in (g["params"] if isinstance(g, dict) else [g])]
-    fused = bool(tensors) and all(p.device.type in FUSED_DEVICES and p.is_floating_point() for p in tensors)
+    fused = not mixed_precision and bool(tensors)
+    fused = fused and all(p.device.type in FUSED_DEVICES and p.is_floating_point() for p in tensors)
     opt = torch.optim.Adam(params, **({"fused": True} if fused else {"foreach": True}), **kwargs)
     if fused:
         opt.register_step_pre_hook(match_layouts)
@@ -362,7 +368,20 @@ class HandPoseStage(L.LightningModule):
 
     def _generator_optimizer(self) -> torch.optim.Optimizer:
         hp = self.hparams
-        return adam(self.generator_parameters(), lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
+        return adam(self.generator_parameters(), self.mixed_precision(), lr=hp.lr, betas=tuple(hp.betas),
+                    weight_decay=hp.weight_decay)  # fmt: skip
+
+    #: The precision the optimisers are built for when no Trainer is attached (the benchmarks' plain loop sets it).
+    precision_without_trainer: str = "32-true"
+
+    def mixed_precision(self) -> bool:
+        """Whether this stage trains under a mixed-precision plugin (``16-mixed``, ``bf16-mixed``): its Trainer's
+        precision, or :attr:`precision_without_trainer` without one. Decides the optimisers' update (:func:`adam`)."""
+        try:
+            precision = self.trainer.precision
+        except RuntimeError:  # not attached to a Trainer
+            precision = self.precision_without_trainer
+        return str(precision).endswith("-mixed")
 
     #: How the cosine schedule steps: ``"epoch"`` (over ``max_epochs``) or ``"step"`` (over the optimiser steps of a
     #: budget in steps, ``trainer.max_steps``); set by :meth:`_cosine_schedulers`.
