@@ -257,8 +257,8 @@ def test_freeze_prior_keeps_the_prior_bit_identical_through_a_fit(tmp_path, free
 def test_the_stages_adam_gives_the_per_parameter_loops_values(channels_last):
     """The stages build Adam with its fused update (``handpose.stages.base.adam``) for speed on the CPU; on the same
     gradients its steps equal the default per-parameter loop's to float rounding (a wrong element or sign would be
-    off by about the learning rate, 1e-3), for both parameter groups of stage II (the deformation at its own rate), with weight decay, for
-    channels-last encoder weights, and for the critic's optimiser."""
+    off by about the learning rate, 1e-3), for both parameter groups of stage II (the deformation at its own rate),
+    with weight decay, for channels-last encoder weights, and for the critic's optimiser."""
     stage = AdversarialStage(**SMALL, deformation_lr=3e-3, weight_decay=1e-4,
                              critic_options={"hidden": 32, "kcs_hidden": 32, "feature_hidden": 32})  # fmt: skip
     if channels_last:
@@ -297,9 +297,9 @@ def test_the_stages_adam_gives_the_per_parameter_loops_values(channels_last):
 
 
 def test_the_fused_adam_steps_right_when_a_gradient_or_state_has_another_layout():
-    """The fused CPU kernel of torch 2.14 walks storage order, so a channels-last weight with a contiguous gradient
-    (or Adam state loaded in the other layout) got wrong steps; the stages' ``adam`` copies such tensors into the
-    parameter's layout first. Checked against the per-parameter loop, which indexes by element."""
+    """The fused CPU kernel of torch 2.14 steps a channels-last weight with a contiguous gradient (or with Adam state
+    loaded in the other layout) wrongly; the stages' ``adam`` copies such tensors into the parameter's layout first.
+    Checked against the per-parameter loop."""
     gen = torch.Generator().manual_seed(0)
     weight = torch.randn(8, 4, 3, 3, generator=gen).contiguous(memory_format=torch.channels_last)
     grads = [torch.randn(8, 4, 3, 3, generator=gen) for _ in range(3)]
