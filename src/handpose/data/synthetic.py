@@ -526,8 +526,10 @@ def _render_parallel(
     workers: int,
     bar: Any,
 ) -> None:
-    """Render ``chunks`` in ``workers`` spawned processes into ``results``; when the pool cannot start or a worker
-    dies, warn once and return with the unfinished chunks left ``None`` (the caller renders those itself)."""
+    """Render ``chunks`` in ``workers`` spawned processes into ``results`` — the pool of the innermost
+    :func:`shared_render_pool` block where there is one (kept open for the next split), else a pool of its own;
+    when the pool cannot start or a worker dies, warn once and return with the unfinished chunks left ``None`` (the
+    caller renders those itself; a broken shared pool is shut and not reused)."""
     from concurrent.futures import ProcessPoolExecutor, as_completed
     from concurrent.futures.process import BrokenProcessPool
 
