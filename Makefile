@@ -7,16 +7,19 @@ DEV    := $(VENV)/.installed
 
 .PHONY: install train smoke test test-fast bench clean
 
-# What running the method needs (`make train`, `make smoke`): the project and its dependencies.
+# What running the method needs (`make train`, `make smoke`): the project and its dependencies, byte-compiled as far
+# as a run imports them (handpose.utils.precompile: 63 s instead of pip compiling all 13 400 files, 81 s).
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e .
+	$(PY) -m pip install --quiet --no-compile -e .
+	$(PY) -m handpose.utils.precompile
 	touch $(STAMP)
 
-# Everything (tests, notebooks, MediaPipe for `make bench`): the `dev` extras on top (26 s more from a fresh clone).
+# Everything (tests, notebooks, MediaPipe for `make bench`): the `dev` extras on top, then every file compiled on all cores.
 $(DEV): $(STAMP)
-	$(PY) -m pip install --quiet -e ".[dev]"
+	$(PY) -m pip install --quiet --no-compile -e ".[dev]"
+	$(PY) -m handpose.utils.precompile --all
 	touch $(DEV)
 
 install: $(DEV)
