@@ -8,7 +8,8 @@ DEV    := $(VENV)/.installed
 .PHONY: install train smoke test test-fast bench clean
 
 # What running the method needs (`make train`, `make smoke`): the project and its dependencies, byte-compiled as far
-# as a run imports them (handpose.utils.precompile: 63 s instead of pip compiling all 13 400 files, 81 s).
+# as a run imports them (handpose.utils.precompile; this target took 68 s from nothing, 91 s with pip compiling all
+# 13 400 files, on a 2-vCPU EPYC).
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
