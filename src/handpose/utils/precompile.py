@@ -6,8 +6,9 @@ Python file of the environment and of the project on all cores instead.
 
 Why the Makefile does this instead of letting pip byte-compile: ``pip install`` compiles every file it installs, one
 after another in one process — the runtime environment holds about 13 400 (torch and its CUDA-wheel dependencies,
-sympy, scipy, wandb, onnx, ...), of which a run imports about 4 000. On a 2-vCPU AMD EPYC, from a fresh virtual
-environment: ``pip install -e .`` 81 s; ``pip install --no-compile -e .`` 49 s plus this module 14.5 s. Compiling
+sympy, scipy, wandb, onnx, ...), of which a run imports about 4 000. On a 2-vCPU AMD EPYC, side by side from
+nothing, the Makefile's runtime install (venv, pip, the project) took 90.7 s with pip compiling and 68.1 s with
+``--no-compile`` and this module (about 14 s of it), with the same import time afterwards. Compiling
 nothing at all is not an option where ``PYTHONDONTWRITEBYTECODE`` is set (some containers and CI images set it):
 every process then compiles what it imports in memory again — 14.5 instead of 6.4 s to import ``handpose.train``,
 paid by the run and by each render worker. The test extras (``make test``) compile the rest with ``--all``.
