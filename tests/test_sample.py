@@ -13,6 +13,8 @@ from torch.utils.data import default_collate
 
 from handpose.data.record import HandRecord
 from handpose.data.sample import (
+    IMAGENET_MEAN,
+    IMAGENET_STD,
     AugmentConfig,
     SampleBuilder,
     apply_affine,
@@ -25,6 +27,7 @@ from handpose.data.sample import (
     mirror_image,
     mirror_record,
     normalize_image,
+    normalize_images,
     rotation_about_principal_point,
     to_original_image,
 )
@@ -285,6 +288,23 @@ def test_finishing_refuses_a_batch_of_augmented_and_plain_samples() -> None:
     aug, plain = SampleBuilder(image_size=32, augment=AugmentConfig()), SampleBuilder(image_size=32)
     with pytest.raises(ValueError, match="mixes augmented and plain"):
         aug.finish([aug.build(rec, img, np.random.default_rng(0)), plain.build(rec, img)])
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.float32])
+def test_normalisation_equals_the_plain_formula_bit_for_bit(dtype) -> None:
+    """``normalize_images`` (channel planes first, constants per plane) equals ``(x / 255 - mean) / std`` written
+    per pixel in the image's own layout, then made channels-first: the same float32 values, for a batch and alone."""
+    gen = np.random.default_rng(3)
+    batch = gen.integers(0, 256, size=(5, 24, 40, 3), dtype=np.uint8)
+    if dtype == np.float32:
+        batch = (batch / 255.0).astype(np.float32) * np.float32(1.01)  # a colour-augmented crop: float, any value
+    mean, std = np.asarray(IMAGENET_MEAN, np.float32), np.asarray(IMAGENET_STD, np.float32)
+    x = batch.astype(np.float32) / 255.0 if dtype == np.uint8 else batch.astype(np.float32)
+    want = ((x - mean) / std).transpose(0, 3, 1, 2)
+    got = normalize_images(batch)
+    assert got.dtype == torch.float32 and got.shape == (5, 3, 24, 40) and got.is_contiguous()
+    np.testing.assert_array_equal(got.numpy(), want)
+    np.testing.assert_array_equal(normalize_image(batch[2]).numpy(), want[2])
 
 
 def test_normalisation_round_trip_and_warp_matches_cv2() -> None:

@@ -244,11 +244,20 @@ def normalize_images(
     rgb: np.ndarray, mean: tuple[float, ...] = IMAGENET_MEAN, std: tuple[float, ...] = IMAGENET_STD
 ) -> torch.Tensor:
     """:func:`normalize_image` of a stack: ``(B, H, W, 3)`` → ``(B, 3, H, W)``, each image as it would be alone
-    (elementwise float32 operations)."""
-    x = rgb.astype(np.float32) / 255.0 if rgb.dtype == np.uint8 else rgb.astype(np.float32)  # a new array: ours
-    np.subtract(x, np.asarray(mean, dtype=np.float32), out=x)
-    np.divide(x, np.asarray(std, dtype=np.float32), out=x)
-    return torch.from_numpy(np.ascontiguousarray(x.transpose(0, 3, 1, 2)))
+    (elementwise float32 operations).
+
+    The channel order is changed first and the per-channel constants applied to whole planes: numpy broadcasts a
+    length-3 last axis one pixel at a time, which made this 5–10× slower on a batch of 64 px crops, for the same
+    float32 operations and so the same values bit for bit."""
+    planes = rgb.transpose(0, 3, 1, 2)
+    if rgb.dtype == np.uint8:
+        x = np.ascontiguousarray(planes).astype(np.float32)
+        x /= np.float32(255.0)
+    else:
+        x = np.ascontiguousarray(planes, dtype=np.float32)  # a new array: ours
+    x -= np.asarray(mean, dtype=np.float32).reshape(1, 3, 1, 1)
+    x /= np.asarray(std, dtype=np.float32).reshape(1, 3, 1, 1)
+    return torch.from_numpy(x)
 
 
 def denormalize_image(
@@ -325,16 +334,22 @@ def color_augment_images(rgb: np.ndarray, draws: list[ColorDraws]) -> np.ndarray
     # In place on this function's own float32 copy, in the same order of float32 operations as the plain
     # expressions (``np.clip(fc * x + (1 - fc) * m, 0, 1)``...), so the values are the same bit for bit; the hue
     # shift is at most ±180° and wraps with one addition or subtraction, which equals np.mod's result exactly.
-    x = rgb.astype(np.float32) / 255.0
+    # Nothing is broadcast along the length-3 colour axis (numpy would loop one pixel at a time there): the grey
+    # image is expanded to three channels by OpenCV, the hue wraps with masked ufuncs instead of boolean indexing,
+    # and the per-image means come from one reduction (row by row, the same pairwise sums as each image's own).
+    n = len(draws)
+    x = rgb.astype(np.float32)
+    x /= np.float32(255.0)
     x *= _per_image([d.brightness for d in draws])
     x.clip(0.0, 1.0, out=x)
-    grey = _cvt(x, cv2.COLOR_RGB2GRAY)
+    means = _cvt(x, cv2.COLOR_RGB2GRAY).reshape(n, -1).mean(axis=1)
     x *= _per_image([d.contrast for d in draws])
-    x += _per_image([(1.0 - d.contrast) * float(g.mean()) for d, g in zip(draws, grey)])
+    x += _per_image([(1.0 - d.contrast) * float(m) for d, m in zip(draws, means)])
     x.clip(0.0, 1.0, out=x)
-    grey = _cvt(x, cv2.COLOR_RGB2GRAY)[..., None]
+    grey = _cvt(x, cv2.COLOR_RGB2GRAY)
+    grey *= _per_image([1.0 - d.saturation for d in draws])[..., 0]
     x *= _per_image([d.saturation for d in draws])
-    x += _per_image([1.0 - d.saturation for d in draws]) * grey
+    x += cv2.cvtColor(grey.reshape(-1, grey.shape[2]), cv2.COLOR_GRAY2RGB).reshape(x.shape)
     x.clip(0.0, 1.0, out=x)
     shifted = [i for i, d in enumerate(draws) if d.hue != 0.0]
     if shifted:
@@ -344,8 +359,8 @@ def color_augment_images(rgb: np.ndarray, draws: list[ColorDraws]) -> np.ndarray
         hue = hsv[..., 0]
         hue += _per_image([360.0 * draws[i].hue for i in shifted])[..., 0]
         below, above = hue < 0.0, hue >= 360.0  # both masks first, as np.mod: -1e-6 wraps to 360.0 and stays
-        hue[below] += 360.0
-        hue[above] -= 360.0
+        np.add(hue, np.float32(360.0), out=hue, where=below)
+        np.subtract(hue, np.float32(360.0), out=hue, where=above)
         part = _cvt(hsv, cv2.COLOR_HSV2RGB)
         part.clip(0.0, 1.0, out=part)
         if whole:
