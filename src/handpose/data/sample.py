@@ -247,7 +247,7 @@ def normalize_images(
     (elementwise float32 operations).
 
     The channel order is changed first and the per-channel constants applied to whole planes: numpy broadcasts a
-    length-3 last axis one pixel at a time, which made this 5–10× slower on a batch of 64 px crops, for the same
+    length-3 last axis one pixel at a time, which made this 5–12× slower on a batch of 64 px crops, for the same
     float32 operations and so the same values bit for bit."""
     planes = rgb.transpose(0, 3, 1, 2)
     if rgb.dtype == np.uint8:
