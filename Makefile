@@ -17,7 +17,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m handpose.utils.precompile
 	touch $(STAMP)
 
-# Everything (tests, notebooks, MediaPipe for `make bench`): the `dev` extras on top, then every file compiled on all cores.
+# Everything (tests, notebooks, MediaPipe for `make bench`): the `dev` extras on top, then every file of the
+# environment byte-compiled on all cores.
 $(DEV): $(STAMP)
 	$(PY) -m pip install --quiet --no-compile -e ".[dev]"
 	$(PY) -m handpose.utils.precompile --all
