@@ -3,6 +3,8 @@ errors of ``init_from`` (a missing file, a checkpoint of another architecture)."
 
 from __future__ import annotations
 
+import math
+
 import lightning as L
 import pytest
 import torch
@@ -76,10 +78,14 @@ def test_finite_critic_losses_do_not_reset_the_generator_counter():
 
 
 class _LRs(L.Callback):
-    """Every optimiser's LR after each training batch."""
+    """Every optimiser's LR after each training batch (and before it: `used`)."""
 
     def __init__(self) -> None:
         self.lrs: list[list[float]] = []
+        self.used: list[list[float]] = []  # and before each batch: the LR its step runs at
+
+    def on_train_batch_start(self, trainer, module, batch, batch_idx) -> None:
+        self.used.append([o.param_groups[0]["lr"] for o in trainer.optimizers])
 
     def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
         self.lrs.append([o.param_groups[0]["lr"] for o in trainer.optimizers])
@@ -115,6 +121,29 @@ def test_stage3_cosine_gives_each_optimiser_its_own_steps():
     assert len(gen) == batches + 1 and _decreasing(gen) and _decreasing(crit)
     assert gen[-1] == pytest.approx(0.02 * 1e-3, rel=1e-6)
     assert crit[-1] == pytest.approx(0.02 * 4e-4, rel=1e-6)
+
+
+def test_warmup_ramps_linearly_then_follows_the_cosine_per_step():
+    torch.manual_seed(0)
+    stage = GeneratorStage(**SMALL, lr=1e-3, scheduler="cosine", warmup_epochs=1.0, freeze_prior=True)
+    lrs = _LRs()
+    trainer = L.Trainer(
+        max_epochs=3, accelerator="cpu", logger=False, enable_checkpointing=False, enable_progress_bar=False,
+        enable_model_summary=False, limit_val_batches=0, num_sanity_val_steps=0, callbacks=[lrs],
+    )  # fmt: skip
+    trainer.fit(stage, datamodule=_Batches(n=2))  # 2 batches an epoch: 6 steps, the first 2 of them the warm-up
+    assert stage.lr_interval == "step"
+    used = [row[0] for row in lrs.used]  # the LR each of the 6 steps ran at
+    # step 0 at 1/2 of the rate, step 1 at the full rate (the warm-up); then the cosine over the 4 steps left,
+    # which ends at the floor once the last step is taken
+    cosine = [1e-3 * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * k / 4))) for k in range(5)]
+    assert used == pytest.approx([0.5e-3, 1e-3] + cosine[:4], rel=1e-6)
+    assert lrs.lrs[-1][0] == pytest.approx(0.02 * 1e-3, rel=1e-6)
+
+
+def test_warmup_must_not_be_negative():
+    with pytest.raises(ValueError, match="warmup_epochs must be >= 0"):
+        PriorStage(image_size=SIZE, scheduler="cosine", warmup_epochs=-1)
 
 
 # -- init_from ---------------------------------------------------------------------------------------------------------

@@ -9,6 +9,10 @@ dropout: 0.0
 # of the last block at 64 px crops about 5x faster than oneDNN's kernel (the convolution's forward + backward 2-2.5x);
 # 0 keeps the library's kernel everywhere.
 small_map_wgrad: 4
+# Where the MANO regressor's global rotation starts when a stage trains from scratch (stage I; the direct control's
+# head starts at the same pose): identity (the hand model's own frame) or data (the mean orientation of the training
+# set's 3D hands). The paper does not say.
+init_rotation: identity
 # Stage II deformation: "gcn" (residual graph network, the paper) or "fc" (ablation).
 deformation: gcn
 # The frame the deformation works in: camera (the prior's output as it is) or hand (turned by the prior's global

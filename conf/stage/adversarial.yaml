@@ -18,12 +18,14 @@ module:
   lr: 1.0e-4           # the paper: Adam 1e-4 in stage III
   weight_decay: 0.0
   scheduler: cosine   # departure: the paper keeps the LR fixed (scheduler: none, as paper_* set)
+  warmup_epochs: 0.0   # epochs of linear LR warm-up before the cosine (which then steps per batch)
   eval_protocols: ${data.eval_protocols}
   headline_protocol: ${data.protocol}
   thresholds: ${data.thresholds}
   thresholds_2d: ${data.thresholds_2d}
   channels_last: true
   small_map_wgrad: ${model.small_map_wgrad}
+  init_rotation: ${model.init_rotation}
   deformation: ${model.deformation}
   deformation_options: ${model.deformation_options}
   freeze_prior: false

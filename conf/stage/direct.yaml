@@ -21,12 +21,14 @@ module:
   lr: ${stage.prior.module.lr}                        # 1e-3 by default
   weight_decay: ${stage.prior.module.weight_decay}
   scheduler: ${stage.prior.module.scheduler}          # cosine by default
+  warmup_epochs: ${stage.prior.module.warmup_epochs}   # 0 by default
   eval_protocols: ${data.eval_protocols}
   headline_protocol: ${data.protocol}
   thresholds: ${data.thresholds}
   thresholds_2d: ${data.thresholds_2d}
   channels_last: true
   small_map_wgrad: ${model.small_map_wgrad}
+  init_rotation: ${model.init_rotation}
 # Stage I's trainer overrides (max_epochs 10 by default). To give the control its own budget, replace the whole
 # node: `'stage.direct.trainer={max_epochs: 5}'`.
 trainer: ${stage.prior.trainer}

@@ -15,7 +15,7 @@ from torch import Tensor, nn
 from handpose.hand.hand_model import NUM_BETAS, HandModel
 from handpose.models.backbone import ResNetEncoder
 from handpose.models.conv import DEFAULT_MAX_POSITIONS
-from handpose.models.rotation import rot6d_to_matrix
+from handpose.models.rotation import matrix_to_rot6d, rot6d_to_matrix
 
 
 @dataclass
@@ -52,6 +52,11 @@ class ManoRegressor(nn.Module):
         with torch.no_grad():
             self.out.bias.zero_()
             self.out.bias[:6] = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+
+    @torch.no_grad()
+    def set_start_rotation(self, rotation: Tensor) -> None:
+        """Start at ``rotation`` ``(3, 3)`` instead of the identity: the 6D part of the output bias."""
+        self.out.bias[:6] = matrix_to_rot6d(torch.as_tensor(rotation, dtype=self.out.bias.dtype))
 
     def forward(self, features: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         x = self.out(self.mlp(features)).float()

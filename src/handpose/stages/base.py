@@ -9,20 +9,23 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
 from dataclasses import dataclass
 from typing import Any
 
 import lightning as L
+import numpy as np
 import torch
 from torch import Tensor
 
-from handpose.hand.hand_model import HandModel
+from handpose.hand.hand_model import NUM_BETAS, HandModel
 from handpose.losses import supervised_losses
 from handpose.data.sample import joints3d_to_camera, to_original_image
 from handpose.metrics.keypoint import MultiProtocolMetric, flatten_scalars
 from handpose.metrics.protocols import PROTOCOLS, applicable_protocols
 from handpose.models.conv import DEFAULT_MAX_POSITIONS
 from handpose.models.prior import PriorNet, PriorOutput
+from handpose.models.rotation import mean_orientation
 
 log = logging.getLogger(__name__)
 
@@ -174,6 +177,8 @@ class HandPoseStage(L.LightningModule):
         image_size, scale_factor: the crop the data module produces (sets the weak-perspective camera's scale prior).
         lambda_pose, lambda_proj, lambda_len, lambda_dir: supervised loss weights (mm and crop-pixel units).
         lr, weight_decay, betas: Adam; ``scheduler``: ``"none"`` or ``"cosine"`` (per epoch, over ``max_epochs``).
+        warmup_epochs: with ``scheduler="cosine"``, a linear warm-up of the learning rate over this many epochs'
+            worth of optimiser steps before the cosine (which then steps per optimiser step); 0: none.
         eval_protocols: protocols reported at test time (None: every protocol that applies to 3D data); the
             headline ``val/epe``/``test/epe`` use ``headline_protocol``.
         thresholds: 3D PCK thresholds (list in mm, or a preset name such as ``"zimmermann"``; None: 20–50 mm).
@@ -182,6 +187,10 @@ class HandPoseStage(L.LightningModule):
         small_map_wgrad: encoder convolutions whose output map has at most this many positions compute their weight
             gradient as one matrix product on the CPU in fp32 (:mod:`handpose.models.conv`; the same gradient, faster
             than oneDNN's kernel on small maps); 0: the library's kernel everywhere.
+        init_rotation: where the regressor's global rotation starts when the stage trains from scratch:
+            ``"identity"`` (the hand model's own frame) or ``"data"`` (the mean orientation of the training set's
+            3D hands, computed when fitting starts: :meth:`start_at_data_orientation`). A stage initialised from a
+            checkpoint (``init_from``, ``resume``) keeps the checkpoint's weights.
     """
 
     def __init__(
@@ -201,17 +210,25 @@ class HandPoseStage(L.LightningModule):
         weight_decay: float = 0.0,
         betas: tuple[float, float] = (0.9, 0.999),
         scheduler: str = "none",
+        warmup_epochs: float = 0.0,
         eval_protocols: list[str] | None = None,
         headline_protocol: str = DEFAULT_HEADLINE,
         thresholds: list[float] | str | None = None,
         thresholds_2d: list[float] | str | None = None,
         channels_last: bool = True,
         small_map_wgrad: int = DEFAULT_MAX_POSITIONS,
+        init_rotation: str = "identity",
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
+        if init_rotation not in INIT_ROTATIONS:
+            raise ValueError(f"init_rotation must be one of {INIT_ROTATIONS}, got {init_rotation!r}")
+        # True once load_weights_from copied a checkpoint's tensors in (init_rotation then leaves them alone)
+        self.initialised_from_weights = False
         if scheduler not in ("none", "cosine"):
             raise ValueError(f"scheduler must be 'none' or 'cosine', got {scheduler!r}")
+        if not warmup_epochs >= 0:
+            raise ValueError(f"warmup_epochs must be >= 0, got {warmup_epochs!r}")
         # Camera scale prior: crop px per mm for a ~150 mm hand box enlarged by scale_factor to fill the crop.
         camera_scale = image_size / (scale_factor * 150.0)
         self.prior = PriorNet(
@@ -260,6 +277,42 @@ class HandPoseStage(L.LightningModule):
                 hp.get("thresholds_2d"),
                 hp.get("eval_count") or "annotated",
             )
+        if stage == "fit" and self.hparams.get("init_rotation", "identity") == "data" and not self.initialised_from_weights:
+            # (a resumed fit restores its checkpoint after this hook, so it overwrites what is set here)
+            self.start_at_data_orientation(getattr(self.trainer, "datamodule", None))
+
+    def start_at_data_orientation(self, datamodule: Any) -> np.ndarray | None:
+        """Start the global rotation at the training set's mean orientation (``init_rotation="data"``).
+
+        The rotation is the chordal mean of the per-hand least-squares rotations of the hand model's starting pose
+        (its mean pose, what the untrained regressor outputs) onto each complete 3D-annotated training hand,
+        root-relative, left hands mirrored as the crops are (:func:`~handpose.models.rotation.mean_orientation`).
+        Returns it ``(3, 3)``, or None (nothing changed) where the training split has no complete 3D hand.
+        """
+        poses = _training_poses(datamodule)
+        if poses is None:
+            log.warning("init_rotation=data: the training split has no complete 3D hand; the rotation starts at the "
+                        "identity")  # fmt: skip
+            return None
+        rotation = mean_orientation(self.start_pose().cpu().numpy(), poses)
+        self.set_start_rotation(torch.as_tensor(rotation, dtype=torch.float32))
+        angle = math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(rotation)) - 1.0) / 2.0))))
+        log.info("stage %s: global rotation starts at the mean orientation of %d training hands (%.0f° from the hand "
+                 "model's frame)", getattr(self, "stage_name", type(self).__name__), len(poses), angle)  # fmt: skip
+        return rotation
+
+    @torch.no_grad()
+    def start_pose(self, rotation: Tensor | None = None) -> Tensor:
+        """``(21, 3)`` mm root-relative: the hand model's mean pose (zero pose coefficients and shape), turned by
+        ``rotation`` (identity if None): what the untrained regressor outputs."""
+        hm, device = self.prior.hand_model, self.device
+        rot = torch.eye(3, device=device)[None] if rotation is None else rotation.to(device).float()[None]
+        out = hm(rot, torch.zeros(1, hm.pose_dim, device=device), torch.zeros(1, NUM_BETAS, device=device))
+        return (out.joints - out.joints[:, :1])[0].float()
+
+    def set_start_rotation(self, rotation: Tensor) -> None:
+        """Make the untrained model's output start at ``rotation`` ``(3, 3)``."""
+        self.prior.regressor.set_start_rotation(rotation)
 
     # -- model -----------------------------------------------------------------------------------------------
     def _image(self, batch: dict[str, Tensor]) -> Tensor:
@@ -408,15 +461,19 @@ class HandPoseStage(L.LightningModule):
         trainer = self.trainer
         floor = self.COSINE_FLOOR
         max_steps = int(getattr(trainer, "max_steps", -1) or -1)
-        if max_steps > 0:
-            per_batch = [int(n) for n in (steps_per_batch or [1] * len(optimizers))]
-            total = self._optimizer_step_budget(max_steps, sum(per_batch))
-            self.lr_interval = "step"
-            return [
-                torch.optim.lr_scheduler.LambdaLR(o, _cosine_factor(max(1, round(total * n / sum(per_batch))), floor))
-                for o, n in zip(optimizers, per_batch)
-            ]
+        warmup = float(self.hparams.get("warmup_epochs", 0.0) or 0.0)
         epochs = int(trainer.max_epochs or -1)
+        if max_steps > 0 or (warmup > 0 and epochs > 0):
+            per_batch = [int(n) for n in (steps_per_batch or [1] * len(optimizers))]
+            total = self._optimizer_step_budget(max_steps if max_steps > 0 else sys.maxsize, sum(per_batch))
+            batches = self._optimizer_batches_per_epoch() if warmup > 0 else 0.0
+            self.lr_interval = "step"
+            scheds = []
+            for o, n in zip(optimizers, per_batch):
+                steps = max(1, round(total * n / sum(per_batch)))
+                warm = min(steps - 1, round(warmup * batches * n)) if warmup > 0 else 0
+                scheds.append(torch.optim.lr_scheduler.LambdaLR(o, _cosine_factor(steps, floor, warm)))
+            return scheds
         if epochs < 1:  # no budget at all (max_epochs=-1 without max_steps): nothing to decay over
             log.warning("scheduler=cosine needs max_epochs or max_steps; training with a constant learning rate")
             return []
@@ -425,6 +482,15 @@ class HandPoseStage(L.LightningModule):
             torch.optim.lr_scheduler.CosineAnnealingLR(o, T_max=epochs, eta_min=o.param_groups[0]["lr"] * floor)
             for o in optimizers
         ]
+
+    def _optimizer_batches_per_epoch(self) -> float:
+        """Batches per epoch that step the optimisers (training batches / gradient accumulation)."""
+        trainer = self.trainer
+        _ = trainer.estimated_stepping_batches  # loads the training data when it is not loaded yet
+        batches = float(trainer.num_training_batches)
+        if not math.isfinite(batches):
+            raise ValueError("warmup_epochs needs a training loader with a length (use a budget in batches)")
+        return batches / max(1, int(getattr(trainer, "accumulate_grad_batches", 1) or 1))
 
     def _optimizer_step_budget(self, max_steps: int, steps_in_a_batch: int) -> int:
         """The ``global_step`` count training will reach: ``max_steps``, or fewer when ``max_epochs`` ends it first."""
@@ -488,6 +554,7 @@ class HandPoseStage(L.LightningModule):
             raise ConfigError(f"{key}: no prior-network weights match this stage's model (no 'prior.*' tensors); "
                               f"{hint}")  # fmt: skip
         self.load_state_dict(matched, strict=False)
+        self.initialised_from_weights = True
         log.info("initialised %d/%d tensors from %s", len(matched), len(own), checkpoint_path)
 
 
@@ -545,11 +612,31 @@ def _architecture_mismatch(
     )
 
 
-def _cosine_factor(total: int, floor: float) -> Any:
-    """``LambdaLR`` factor of a cosine from 1 at step 0 to ``floor`` at step ``total``, ``floor`` after it."""
+def _cosine_factor(total: int, floor: float, warmup: int = 0) -> Any:
+    """``LambdaLR`` factor of a cosine from 1 at step ``warmup`` to ``floor`` at step ``total``, ``floor`` after it;
+    before step ``warmup`` a linear ramp ``(step + 1) / warmup``."""
 
     def factor(step: int) -> float:
-        t = min(step, total) / total
+        if step < warmup:
+            return (step + 1) / warmup
+        t = min(step - warmup, total - warmup) / max(1, total - warmup)
         return floor + (1.0 - floor) * 0.5 * (1.0 + math.cos(math.pi * t))
 
     return factor
+
+
+#: Where the regressor's global rotation starts (``init_rotation``).
+INIT_ROTATIONS = ("identity", "data")
+
+
+def _training_poses(datamodule: Any) -> np.ndarray | None:
+    """``(N, 21, 3)`` mm: the complete 3D-annotated hands of the data module's training split, root-relative, left
+    hands mirrored to right ones (what the model sees); None where there are none (or no data module)."""
+    dataset = getattr(datamodule, "datasets", {}).get("train") if datamodule is not None else None
+    records = getattr(dataset, "records", None) or []
+    poses = [
+        np.where(r.is_left, np.array([-1.0, 1.0, 1.0]), 1.0) * (r.joints3d - r.joints3d[:1])
+        for r in records
+        if r.joints3d is not None and bool(np.all(r.valid3d))
+    ]
+    return np.stack(poses) if poses else None

@@ -90,15 +90,21 @@ class DirectRegressionStage(HandPoseStage):
         )
 
     @torch.no_grad()
-    def _mean_pose(self) -> tuple[Tensor, Tensor]:
-        """The hand model's mean pose as stage I outputs it at step 0: 3D in ``coord_scale_mm`` units (root-relative)
-        and its projection by the unit camera, in units of half the crop around the crop centre."""
-        hm = self.prior.hand_model
-        out = hm(torch.eye(3)[None], torch.zeros(1, hm.pose_dim), torch.zeros(1, 10))
-        joints = (out.joints - out.joints[:, :1])[0].float()
+    def _mean_pose(self, rotation: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """The hand model's mean pose as stage I outputs it at step 0 (turned by ``rotation``, as stage I's with the
+        same ``init_rotation``): 3D in ``coord_scale_mm`` units (root-relative) and its projection by the unit camera,
+        in units of half the crop around the crop centre."""
+        joints = self.start_pose(rotation)
         half = self.prior.image_size / 2.0
         uv = self.prior.camera_scale * joints[:, :2] + half
         return joints / self.hparams.coord_scale_mm, (uv - half) / half
+
+    @torch.no_grad()
+    def set_start_rotation(self, rotation: Tensor) -> None:
+        """Start both heads at the mean pose turned by ``rotation`` (stage I's start with the same rotation)."""
+        mean3d, mean2d = self._mean_pose(rotation)
+        self.head[-1].bias.copy_(mean3d.reshape(-1))
+        self.head2d.bias.copy_(mean2d.reshape(-1))
 
     def forward(self, image: Tensor) -> Prediction:
         features = self.prior.encoder(image)

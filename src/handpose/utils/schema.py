@@ -445,6 +445,7 @@ RULES: dict[str, dict[str, Rule]] = {
         "betas": each(within(0, 1, " (Adam's betas)", hi_open=True)),
         "critic_betas": each(within(0, 1, " (Adam's betas)", hi_open=True)),
         "scheduler": one_of(("none", "cosine")),
+        "warmup_epochs": at_least(0, " (epochs of linear learning-rate warm-up; 0: none)"),
         "backbone": one_of(_backbones),
         "head_hidden": POSITIVE_INT,
         "dropout": PROBABILITY,
@@ -462,6 +463,7 @@ RULES: dict[str, dict[str, Rule]] = {
         "max_bad_steps": at_least(0, " (non-finite losses in a row that are skipped)"),
         "coord_scale_mm": above(0),
         "small_map_wgrad": at_least(0, " (output positions; 0: the library's weight gradient everywhere)"),
+        "init_rotation": one_of(("identity", "data")),
     },
     "deformation_options": {
         "hidden": POSITIVE_INT,
