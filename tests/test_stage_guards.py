@@ -1,5 +1,5 @@
-"""Stage guards: stage III's per-optimiser non-finite counters, the cosine schedule over a step budget, and the
-errors of ``init_from`` (a missing file, a checkpoint of another architecture)."""
+"""Stage guards: stage III's per-optimiser non-finite counters, the cosine schedule over a step budget (and after a
+warm-up), and the errors of ``init_from`` (a missing file, a checkpoint of another architecture)."""
 
 from __future__ import annotations
 
