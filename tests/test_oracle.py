@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from handpose.data import read_records
 from handpose.data.synthetic import SyntheticConfig, SyntheticGenerator
-from handpose.oracle import _root_relative_right, oracle_epes
+from handpose.oracle import oracle_epes
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +40,7 @@ def test_exact_hands_reach_both_label_sets(hands):
     assert out["convention_oracle_test_epe"] < 1e-3
     # the two label sets themselves are far apart: the oracle is not trivially small
     gap = np.linalg.norm(
-        np.stack([_root_relative_right(a) - _root_relative_right(c) for a, c in zip(annotated, control)]), axis=-1
+        np.stack([a.root_relative_right() - c.root_relative_right() for a, c in zip(annotated, control)]), axis=-1
     )
     assert gap.mean() > 5.0
 
@@ -54,8 +54,8 @@ def test_an_orientation_error_costs_more_on_the_annotated_keypoints(hands):
     turns = Rotation.from_rotvec(turns / np.linalg.norm(turns, axis=1, keepdims=True) * np.radians(20.0)).as_matrix()
     out = oracle_epes(np.einsum("bij,bkj->bki", turns, joints), np.einsum("bij,bkj->bki", turns, vertices), betas,
                       control, annotated, convention)  # fmt: skip
-    y = np.stack([_root_relative_right(a) for a in annotated])
-    m = np.stack([_root_relative_right(c) for c in control])
+    y = np.stack([a.root_relative_right() for a in annotated])
+    m = np.stack([c.root_relative_right() for c in control])
     want_annotated = np.linalg.norm(np.einsum("bij,bkj->bki", turns, y) - y, axis=-1).mean()
     want_model = np.linalg.norm(np.einsum("bij,bkj->bki", turns, m) - m, axis=-1).mean()
     assert out["convention_oracle_test_epe"] == pytest.approx(want_annotated, abs=1e-3)

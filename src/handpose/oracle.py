@@ -45,14 +45,6 @@ def annotate_hands(
     return out - out[:, ROOT : ROOT + 1]
 
 
-def _root_relative_right(record: Any) -> np.ndarray:
-    """A record's 3D labels as an un-augmented sample holds them: mirrored for a left hand, minus the root."""
-    j = record.joints3d.astype(np.float64)
-    if record.is_left:
-        j[:, 0] *= -1.0
-    return j - j[ROOT]
-
-
 def _synthetic_options(datamodule: Any) -> dict[str, Any] | None:
     hp = datamodule.hparams
     if hp.name != "synthetic" or (hp.reader_options or {}).get("labels") != "model":
@@ -137,8 +129,8 @@ def oracle_epes(
         raise ValueError(
             f"oracle_epes: {len(joints)} hands for {len(control)} control and {len(annotated)} annotated records"
         )
-    model = np.stack([_root_relative_right(r) for r in control])
-    target = np.stack([_root_relative_right(r) for r in annotated])
+    model = np.stack([r.root_relative_right() for r in control])
+    target = np.stack([r.root_relative_right() for r in annotated])
     hands = annotate_hands(joints, vertices, betas, convention)
     valid = np.ones(joints.shape[:2], dtype=bool)
     return {

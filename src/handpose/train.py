@@ -51,11 +51,8 @@ def _mean_pose_baseline(datamodule: Any) -> float | None:
     if not train or not test or train[0].joints3d is None or test[0].joints3d is None:
         return None
 
-    def rel(records: list) -> np.ndarray:
-        j = np.stack([r.joints3d - r.joints3d[:1] for r in records])
-        left = np.array([r.is_left for r in records])
-        j[left, :, 0] *= -1.0  # the model sees right hands
-        return j
+    def rel(records: list) -> np.ndarray:  # float32, as the labels (a float32 difference, rounded once either way)
+        return np.stack([r.root_relative_right() for r in records]).astype(np.float32)
 
     mean = rel(train).mean(axis=0)
     gt = rel(test)

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from handpose.errors import HandposeError
-from handpose.hand.skeleton import NUM_JOINTS
+from handpose.hand.skeleton import NUM_JOINTS, ROOT
 
 SPLITS = ("train", "val", "test")
 
@@ -52,6 +52,14 @@ class HandRecord:
     def visible_or_all(self) -> np.ndarray:
         """``(21,)`` bool: :attr:`visible`, or all True where the dataset gives no visibility."""
         return np.ones(NUM_JOINTS, dtype=bool) if self.visible is None else self.visible
+
+    def root_relative_right(self) -> np.ndarray:
+        """``(21, 3)`` float64 mm: the 3D labels as an un-augmented sample holds them (the model sees right hands):
+        mirrored (x → −x) for a left hand, minus the root joint. Only for records with :attr:`joints3d`."""
+        j = self.joints3d.astype(np.float64)
+        if self.is_left:
+            j[:, 0] *= -1.0
+        return j - j[ROOT]
 
     def __post_init__(self) -> None:
         where = f"HandRecord({self.image_path!r})"

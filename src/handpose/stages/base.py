@@ -471,7 +471,7 @@ class HandPoseStage(L.LightningModule):
             scheds = []
             for o, n in zip(optimizers, per_batch):
                 steps = max(1, round(total * n / sum(per_batch)))
-                warm = min(steps - 1, round(warmup * batches * n)) if warmup > 0 else 0
+                warm = min(steps - 1, round(warmup * batches * n))  # 0 without a warm-up
                 scheds.append(torch.optim.lr_scheduler.LambdaLR(o, _cosine_factor(steps, floor, warm)))
             return scheds
         if epochs < 1:  # no budget at all (max_epochs=-1 without max_steps): nothing to decay over
@@ -634,9 +634,5 @@ def _training_poses(datamodule: Any) -> np.ndarray | None:
     hands mirrored to right ones (what the model sees); None where there are none (or no data module)."""
     dataset = getattr(datamodule, "datasets", {}).get("train") if datamodule is not None else None
     records = getattr(dataset, "records", None) or []
-    poses = [
-        np.where(r.is_left, np.array([-1.0, 1.0, 1.0]), 1.0) * (r.joints3d - r.joints3d[:1])
-        for r in records
-        if r.joints3d is not None and bool(np.all(r.valid3d))
-    ]
+    poses = [r.root_relative_right() for r in records if r.joints3d is not None and bool(np.all(r.valid3d))]
     return np.stack(poses) if poses else None
