@@ -38,14 +38,17 @@ def test_default_config_resolves_paths_from_the_checkout(tmp_path):
     assert cfg.stage.prior.module.headline_protocol == "root_relative"
 
 
-def test_cpu_long_budget_changes_only_stage_one_epochs(tmp_path):
-    default, long = (compose_train(o, output_dir=str(tmp_path)) for o in ([], ["budget=cpu_long"]))
-    assert default.stage.prior.trainer.max_epochs == 10 and long.stage.prior.trainer.max_epochs == 30
-    assert long.stage.direct.trainer.max_epochs == 30  # the direct-regression control follows stage I's budget
-    assert [long.stage[s].trainer.max_epochs for s in ("generator", "adversarial")] == [4, 4]
-    raw_default, raw_long = (OmegaConf.to_container(c, resolve=False) for c in (default, long))
-    raw_long["stage"]["prior"]["trainer"]["max_epochs"] = 10
-    assert raw_long == raw_default
+@pytest.mark.parametrize(("budget", "epochs"), [("cpu_long", [30, 4, 4]), ("cpu_10_4_4", [10, 4, 4])])
+def test_cpu_budgets_change_only_the_stages_epochs(tmp_path, budget, epochs):
+    default, other = (compose_train(o, output_dir=str(tmp_path)) for o in ([], [f"budget={budget}"]))
+    stages = ("prior", "generator", "adversarial")
+    assert [default.stage[s].trainer.max_epochs for s in stages] == [14, 2, 2]
+    assert [other.stage[s].trainer.max_epochs for s in stages] == epochs
+    assert other.stage.direct.trainer.max_epochs == epochs[0]  # the direct-regression control follows stage I's budget
+    raw_default, raw_other = (OmegaConf.to_container(c, resolve=False) for c in (default, other))
+    for s in stages:
+        raw_other["stage"][s]["trainer"]["max_epochs"] = raw_default["stage"][s]["trainer"]["max_epochs"]
+    assert raw_other == raw_default
 
 
 def test_unknown_key_is_a_composition_error(tmp_path):

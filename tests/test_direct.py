@@ -123,9 +123,9 @@ def test_experiment_runs_the_control_only(tmp_path):
     cfg = compose_train(["+experiment=direct_regression"], output_dir=str(tmp_path))
     assert list(cfg.stages) == ["direct"] and cfg.task_name == "direct_regression"
     assert cfg.stage.direct.module.lr == pytest.approx(1e-3) and cfg.stage.direct.module.scheduler == "cosine"
-    assert cfg.stage.direct.trainer.max_epochs == 10
+    assert cfg.stage.direct.trainer.max_epochs == 14
     own = compose_train(["+experiment=direct_regression", "stage.direct.trainer={max_epochs: 3}"], str(tmp_path))
-    assert own.stage.direct.trainer.max_epochs == 3 and own.stage.prior.trainer.max_epochs == 10
+    assert own.stage.direct.trainer.max_epochs == 3 and own.stage.prior.trainer.max_epochs == 14
 
 
 def test_one_command_trains_tests_and_checkpoints(tmp_path, cache_dir):

@@ -42,7 +42,7 @@ module:
   max_bad_steps: 10
 # Its own trainer settings: manual optimisation rejects Trainer-level clipping and accumulation.
 trainer:
-  max_epochs: 4   # departure: the paper trains 100 epochs (paper_resnet50 does)
+  max_epochs: 2   # departure: the paper trains 100 epochs (paper_resnet50 does); the CPU default splits 14 + 2 + 2
   gradient_clip_val: null
   accumulate_grad_batches: 1
 max_batches: null

@@ -29,7 +29,7 @@ module:
   channels_last: true
   small_map_wgrad: ${model.small_map_wgrad}
   init_rotation: ${model.init_rotation}
-# Stage I's trainer overrides (max_epochs 10 by default). To give the control its own budget, replace the whole
+# Stage I's trainer overrides (max_epochs 14 by default). To give the control its own budget, replace the whole
 # node: `'stage.direct.trainer={max_epochs: 5}'`.
 trainer: ${stage.prior.trainer}
 monitor: ${stage.prior.monitor}
