@@ -1,6 +1,6 @@
 # @package _global_
 # budget=cpu_long: the embedded default with 30 epochs of stage I (30 + 4 + 4), about 35 minutes on a 2-core
-# CPU. Stage I underfits the default's 10 epochs (its training error equals its validation error and still falls);
+# CPU. Stage I underfits 10 epochs (its training error equals its validation error and still falls; the default has 14);
 # at 30 it reaches 0.40 x the mean-pose baseline on the control labels (27.4 mm, one seed, against 36.0 ± 0.9 mm at
 # 10 epochs over three; docs/benchmark.md), where the annotation convention costs the prior enough to be corrected.
 #   python -m handpose.train budget=cpu_long

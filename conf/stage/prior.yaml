@@ -27,8 +27,9 @@ module:
 # Overrides merged onto the trainer config for this stage.
 trainer:
   # departure: the paper trains 100 epochs (paper_resnet50 does). Of the CPU default's 18 epochs stage I gets 14
-  # (then 2 + 2): the prior underfits and learns faster at its 1e-3 than the later stages at 1e-4; at the same time as
-  # 10 + 4 + 4 the final stage ends ~1.2 mm lower over three seeds (docs/benchmark.md; budget=cpu_10_4_4 is the old split).
+  # (then 2 + 2): the prior underfits and learns faster at its 1e-3 than the later stages at 1e-4; in the same time
+  # as 10 + 4 + 4 the final stage ends 1.2 mm lower over three seeds (docs/benchmark.md; budget=cpu_10_4_4: the old
+  # split).
   max_epochs: 14
 # Metric that selects this stage's best checkpoint (lower is better).
 monitor: val/epe
