@@ -1,13 +1,15 @@
 """How much of the annotation gap can stage II's deformation remove, as a function of how good the prior is?
 
-``python benchmarks/deformation_headroom.py RUN [--angles 0,10,20,40] [--epochs 20] [--out FILE.json]``
+``python benchmarks/deformation_headroom.py RUN [--angles 0,10,20,40] [--epochs 20] [--out FILE.json]
+[--deformation gcn|fc] [--option KEY=VALUE ...]``
 
 RUN is a finished ``python -m handpose.train`` run on the synthetic data (its ``.hydra/config.yaml`` and its stage-I
 checkpoint ``prior/checkpoints/best.ckpt``). The script renders nothing new: it reads the run's synthetic cache with
 both label sets (``labels=annotated``, the keypoints as a dataset annotates them, and ``labels=model``, the hand
 model's own joints), runs the stage-I network once over the un-augmented train and test splits, and then trains the
 run's own deformation module (``model.deformation`` with ``model.deformation_options``, L_pose, Adam) on frozen
-inputs, target = the annotated keypoints, for these inputs:
+inputs, target = the annotated keypoints, for these inputs (``--deformation`` and ``--option`` change the module's
+kind and options, YAML values, e.g. ``--option node_identity=true``):
 
 - ``rotated θ``: the hand model's exact joints turned about the wrist by θ degrees about a random axis (one draw per
   sample, fixed): a prior whose only error is its global orientation, the largest part of a weak prior's error
@@ -36,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import yaml
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 from smplx.lbs import batch_rodrigues
@@ -116,9 +119,19 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--deformation", default=None, help="the deformation's kind (default: the run's)")
+    parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                        help="a deformation option over the run's (repeatable; the value is YAML)")  # fmt: skip
     args = parser.parse_args(argv)
     register_resolvers()
     cfg = OmegaConf.load(args.run / ".hydra" / "config.yaml")
+    if args.deformation:
+        cfg.model.deformation = args.deformation
+    for item in args.option:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            sys.exit(f"deformation_headroom: --option {item!r} must be KEY=VALUE (e.g. node_identity=true)")
+        cfg.model.deformation_options[key] = yaml.safe_load(value)
     if cfg.data.name != "synthetic":
         sys.exit(f"deformation_headroom: {args.run} trained on {cfg.data.name!r}; it needs the synthetic data "
                  "(both label sets)")
@@ -167,6 +180,7 @@ def main(argv: list[str] | None = None) -> dict:
               f"gain {before - after:5.2f} | orientation error p10/p50/p90 {q[0]:.1f}/{q[1]:.1f}/{q[2]:.1f} deg, "
               f"turned onto the model joints {float(turned.mean()):.2f} mm", flush=True)  # fmt: skip
     result = {"run": str(args.run), "epochs": args.epochs, "lr": args.lr, "deformation": str(cfg.model.deformation),
+              "deformation_options": OmegaConf.to_container(cfg.model.deformation_options, resolve=True),
               "label_gap_test_mm": _epe(parts["test"]["y"], parts["test"]["m"]), "rows": rows}  # fmt: skip
     if args.out:
         args.out.write_text(json.dumps(result, indent=2))

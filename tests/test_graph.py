@@ -183,3 +183,39 @@ def test_build_deformation_rejects_unknown_kind():
     assert isinstance(build_deformation("fc", 8), DeformationFC)
     with pytest.raises(ValueError, match=r"'gcn', 'fc'.*'mlp'"):
         build_deformation("mlp", 8)
+
+
+def test_node_identity_tells_equivalent_joints_apart():
+    # The five fingers are the same chain on the graph (wrist → 4 joints), and the image feature is the same at every
+    # node: with the same coordinates at every joint, a graph convolution that shares its weights over the nodes
+    # gives every finger the same output, so it cannot learn finger-specific offsets; the one-hot joint index can.
+    prior = torch.zeros(8, 21, 3)
+    features = torch.randn(8, 16)
+    target = torch.zeros(8, 21, 3)
+    target[:, list(skeleton.FINGERTIPS), 0] = torch.tensor([-20.0, -10.0, 0.0, 10.0, 20.0])  # mm, one per finger
+    fitted = {}
+    for identity in (False, True):
+        torch.manual_seed(0)
+        model = DeformationGCN(16, hidden=32, num_blocks=2, feature_reduce=8, norm="layer", node_identity=identity)
+        assert torch.equal(model(prior, features), torch.zeros(8, 21, 3))  # still starts at the prior exactly
+        opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+        for _ in range(300):
+            loss = ((model(prior, features) - target) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            fitted[identity] = model(prior, features)[:, list(skeleton.FINGERTIPS), 0]
+    # without it the tips are one output, exactly (to float rounding), whatever the training: the best it can do is
+    # their mean offset, 0 mm
+    assert (fitted[False] - fitted[False][:, :1]).abs().max() < 1e-3
+    assert fitted[False].abs().max() < 1.0
+    # with it every tip reaches its own offset (the mean |offset| is 12 mm)
+    assert (fitted[True] - target[:, list(skeleton.FINGERTIPS), 0]).abs().mean() < 3.0
+
+
+def test_node_identity_is_a_gcn_option_the_fc_ablation_ignores():
+    model = build_deformation("gcn", 8, hidden=16, num_blocks=1, node_identity=True)
+    assert model.node_identity and model.blocks[0].conv1.in_features == 3 + 64 + 21
+    assert "node_ids" not in model.state_dict()  # fixed, not a checkpointed weight
+    assert isinstance(build_deformation("fc", 8, node_identity=True), DeformationFC)

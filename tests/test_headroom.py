@@ -8,6 +8,7 @@ import json
 import math
 from pathlib import Path
 
+import pytest
 from omegaconf import OmegaConf
 
 from tests.helpers import compose_train
@@ -55,3 +56,14 @@ def test_headroom_rows_on_a_smoke_run(tmp_path, cache_dir):
     assert math.isfinite(prior["exact_convention"])
     for r in result["rows"]:
         assert math.isfinite(r["after"]) and math.isclose(r["gain"], r["before"] - r["after"])
+    # the deformation's kind and options can be changed from the command line (YAML values); a malformed one is
+    # named before anything runs
+    other = _script().main([str(out), "--angles", "0", "--epochs", "1", "--option", "node_identity=true",
+                            "--option", "hidden=16"])  # fmt: skip
+    assert other["deformation"] == "gcn"
+    assert other["deformation_options"]["node_identity"] is True and other["deformation_options"]["hidden"] == 16
+    assert [r["input"] for r in other["rows"]] == ["rotated 0", "prior"]
+    assert math.isclose(other["rows"][0]["before"], exact["before"])  # same inputs, another deformation
+    assert _script().main([str(out), "--angles", "", "--epochs", "1", "--deformation", "fc"])["deformation"] == "fc"
+    with pytest.raises(SystemExit, match="node_identity=true"):
+        _script().main([str(out), "--option", "node_identity"])

@@ -62,6 +62,13 @@ class DeformationGCN(nn.Module):
         adjacency: Â normalisation, ``"symmetric"`` or ``"row"``.
         activation: activation inside the blocks.
         output_norm: normalise the residual stream (with ``norm``) before the output layer.
+        node_identity: append a one-hot joint index (21 channels) to every node's input. A graph convolution shares
+            its weights over the nodes, and the image feature is the same at every node, so without it a node tells
+            which joint it is only from its prior coordinate and its neighbours'; with it the first layer has a
+            learnable input per joint, and a joint-specific offset (an annotation convention's, or a joint's
+            position read from the image feature) is one set of weights away. Not in the paper (which gives no
+            layer details); per-node weights are what SemGCN's and the Modulated GCN's layers add for the same
+            reason (Zhao et al., CVPR 2019; Zou & Tang, ICCV 2021).
 
     Shapes:
         ``forward(prior_joints (B, 21, 3) mm, features (B, F)) → delta (B, 21, 3) mm``.
@@ -79,6 +86,7 @@ class DeformationGCN(nn.Module):
         adjacency: str = "symmetric",
         activation: str = "relu",
         output_norm: bool = True,
+        node_identity: bool = False,
     ) -> None:
         super().__init__()
         if num_blocks < 1:
@@ -93,6 +101,10 @@ class DeformationGCN(nn.Module):
             nn.Linear(feature_dim, feature_reduce) if feature_reduce is not None else nn.Identity()
         )
         node_in = 3 + (feature_reduce if feature_reduce is not None else feature_dim)
+        self.node_identity = bool(node_identity)
+        if self.node_identity:  # a fixed one-hot per joint: the first layer's weights on it are the learnable part
+            self.register_buffer("node_ids", torch.eye(skeleton.NUM_JOINTS), persistent=False)
+            node_in += skeleton.NUM_JOINTS
         widths = [node_in] + [hidden] * num_blocks
         self.blocks = nn.Sequential(
             *(
@@ -111,9 +123,11 @@ class DeformationGCN(nn.Module):
         """Δ ``(B, 21, 3)`` mm from prior joints ``(B, 21, 3)`` mm and image features ``(B, F)``."""
         _check_inputs("DeformationGCN", prior_joints, features, self.feature_dim)
         f = self.feature_reduce(features)
-        nodes = torch.cat(
-            [prior_joints / self.coord_scale_mm, f[:, None, :].expand(-1, skeleton.NUM_JOINTS, -1)], dim=-1
-        )
+        b = prior_joints.shape[0]
+        parts = [prior_joints / self.coord_scale_mm, f[:, None, :].expand(-1, skeleton.NUM_JOINTS, -1)]
+        if self.node_identity:
+            parts.append(self.node_ids.to(f.dtype)[None].expand(b, -1, -1))
+        nodes = torch.cat(parts, dim=-1)
         return self.head(self.output_norm(self.blocks(nodes))) * self.coord_scale_mm
 
 
