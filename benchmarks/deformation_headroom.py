@@ -1,7 +1,7 @@
 """How much of the annotation gap can stage II's deformation remove, as a function of how good the prior is?
 
 ``python benchmarks/deformation_headroom.py RUN [--angles 0,10,20,40] [--epochs 20] [--out FILE.json]
-[--deformation gcn|fc] [--option KEY=VALUE ...]``
+[--deformation gcn|fc] [--option KEY=VALUE ...] [--seed S]``
 
 RUN is a finished ``python -m handpose.train`` run on the synthetic data (its ``.hydra/config.yaml`` and its stage-I
 checkpoint ``prior/checkpoints/best.ckpt``). The script renders nothing new: it reads the run's synthetic cache with
@@ -9,7 +9,7 @@ both label sets (``labels=annotated``, the keypoints as a dataset annotates them
 model's own joints), runs the stage-I network once over the un-augmented train and test splits, and then trains the
 run's own deformation module (``model.deformation`` with ``model.deformation_options``, L_pose, Adam) on frozen
 inputs, target = the annotated keypoints, for these inputs (``--deformation`` and ``--option`` change the module's
-kind and options, YAML values, e.g. ``--option node_identity=true``):
+kind and options, YAML values, e.g. ``--option node_identity=true``; ``--seed`` its initialisation and batch order):
 
 - ``rotated θ``: the hand model's exact joints turned about the wrist by θ degrees about a random axis (one draw per
   sample, fixed): a prior whose only error is its global orientation, the largest part of a weak prior's error
@@ -119,6 +119,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--seed", type=int, default=0, help="the deformation's initialisation and batch order")
     parser.add_argument("--deformation", default=None, help="the deformation's kind (default: the run's)")
     parser.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
                         help="a deformation option over the run's (repeatable; the value is YAML)")  # fmt: skip
@@ -166,7 +167,7 @@ def main(argv: list[str] | None = None) -> dict:
         te = parts["test"]
         before, ideal = _epe(te["x"], te["y"]), _epe(te["x"], te["m"])
         oracle = _epe(te["x_exact"], te["y"])
-        after = fit(cfg, parts["train"], te, args.epochs, args.lr, use_features=name == "prior")
+        after = fit(cfg, parts["train"], te, args.epochs, args.lr, use_features=name == "prior", seed=args.seed)
         angles, turned = orientation_errors(te["x"], te["m"])
         q = [float(v) for v in torch.quantile(angles, torch.tensor([0.1, 0.5, 0.9], dtype=angles.dtype))]
         rows.append({"input": name, "input_vs_model_joints": ideal, "before": before, "after": after,
@@ -179,7 +180,8 @@ def main(argv: list[str] | None = None) -> dict:
               f"convention's cost {before - oracle:5.2f}, "
               f"gain {before - after:5.2f} | orientation error p10/p50/p90 {q[0]:.1f}/{q[1]:.1f}/{q[2]:.1f} deg, "
               f"turned onto the model joints {float(turned.mean()):.2f} mm", flush=True)  # fmt: skip
-    result = {"run": str(args.run), "epochs": args.epochs, "lr": args.lr, "deformation": str(cfg.model.deformation),
+    result = {"run": str(args.run), "epochs": args.epochs, "lr": args.lr, "seed": args.seed,
+              "deformation": str(cfg.model.deformation),
               "deformation_options": OmegaConf.to_container(cfg.model.deformation_options, resolve=True),
               "label_gap_test_mm": _epe(parts["test"]["y"], parts["test"]["m"]), "rows": rows}  # fmt: skip
     if args.out:

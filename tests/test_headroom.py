@@ -58,9 +58,9 @@ def test_headroom_rows_on_a_smoke_run(tmp_path, cache_dir):
         assert math.isfinite(r["after"]) and math.isclose(r["gain"], r["before"] - r["after"])
     # the deformation's kind and options can be changed from the command line (YAML values); a malformed one is
     # named before anything runs
-    other = _script().main([str(out), "--angles", "0", "--epochs", "1", "--option", "node_identity=true",
+    other = _script().main([str(out), "--angles", "0", "--epochs", "1", "--seed", "3", "--option", "node_identity=true",
                             "--option", "hidden=16"])  # fmt: skip
-    assert other["deformation"] == "gcn"
+    assert other["deformation"] == "gcn" and other["seed"] == 3 and result["seed"] == 0
     assert other["deformation_options"]["node_identity"] is True and other["deformation_options"]["hidden"] == 16
     assert [r["input"] for r in other["rows"]] == ["rotated 0", "prior"]
     assert math.isclose(other["rows"][0]["before"], exact["before"])  # same inputs, another deformation

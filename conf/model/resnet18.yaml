@@ -25,7 +25,7 @@ deformation_options:
   norm: batch
   coord_scale_mm: 100.0
   output_norm: true   # departure: one normalisation before the zero-initialised output layer (steadier start)
-  node_identity: false   # true: a one-hot joint index in every node's input (not in the paper; docs/benchmark.md)
+  node_identity: false   # true: a one-hot joint index at every node (not in the paper; no better: docs/benchmark.md)
 # Stage III critic: "multi" (image feature + pose + KCS, the paper) or "single" (pose only, ablation).
 critic: multi
 critic_options:

@@ -67,8 +67,9 @@ class DeformationGCN(nn.Module):
             which joint it is only from its prior coordinate and its neighbours'; with it the first layer has a
             learnable input per joint, and a joint-specific offset (an annotation convention's, or a joint's
             position read from the image feature) is one set of weights away. Not in the paper (which gives no
-            layer details); per-node weights are what SemGCN's and the Modulated GCN's layers add for the same
-            reason (Zhao et al., CVPR 2019; Zou & Tang, ICCV 2021).
+            layer details); the same limit is why SemGCN learns a weight per edge and the Modulated GCN a
+            modulation vector per node (Zhao et al., CVPR 2019; Zou & Tang, ICCV 2021). Measured on this
+            project's benchmark it did not help (docs/benchmark.md); off by default.
 
     Shapes:
         ``forward(prior_joints (B, 21, 3) mm, features (B, F)) → delta (B, 21, 3) mm``.
