@@ -44,6 +44,7 @@ from omegaconf import OmegaConf
 from smplx.lbs import batch_rodrigues
 
 from handpose.data.datamodule import HandDataset
+from handpose.errors import ConfigError
 from handpose.losses import pose_loss
 from handpose.metrics.functional import epe_mean, joint_errors
 from handpose.metrics.protocols import proper_rotation
@@ -133,6 +134,11 @@ def main(argv: list[str] | None = None) -> dict:
         if not sep or not key:
             sys.exit(f"deformation_headroom: --option {item!r} must be KEY=VALUE (e.g. node_identity=true)")
         cfg.model.deformation_options[key] = yaml.safe_load(value)
+    try:  # the kind and options checked now, with the check fit() meets, not after the minutes of the prior pass
+        build_deformation(str(cfg.model.deformation), 1,
+                          **OmegaConf.to_container(cfg.model.deformation_options, resolve=True))  # fmt: skip
+    except ConfigError as err:
+        sys.exit(f"deformation_headroom: {err}")
     if cfg.data.name != "synthetic":
         sys.exit(f"deformation_headroom: {args.run} trained on {cfg.data.name!r}; it needs the synthetic data "
                  "(both label sets)")

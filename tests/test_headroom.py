@@ -67,3 +67,5 @@ def test_headroom_rows_on_a_smoke_run(tmp_path, cache_dir):
     assert _script().main([str(out), "--angles", "", "--epochs", "1", "--deformation", "fc"])["deformation"] == "fc"
     with pytest.raises(SystemExit, match="node_identity=true"):
         _script().main([str(out), "--option", "node_identity"])
+    with pytest.raises(SystemExit, match="node_identiy"):  # a misspelt option, named before the prior pass
+        _script().main([str(out), "--option", "node_identiy=true"])
