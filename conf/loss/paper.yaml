@@ -5,3 +5,5 @@ lambda_proj: 0.1
 lambda_len: 0.01
 lambda_dir: 0.1
 lambda_wass: 0.01
+# Not in the paper: with model.rotation=readout, the weight of L_pose on the regressor's read-out joints.
+lambda_readout: 1.0

@@ -26,6 +26,8 @@ module:
   channels_last: true
   small_map_wgrad: ${model.small_map_wgrad}
   init_rotation: ${model.init_rotation}
+  rotation: ${model.rotation}
+  lambda_readout: ${loss.lambda_readout}
   deformation: ${model.deformation}
   deformation_options: ${model.deformation_options}
   freeze_prior: false

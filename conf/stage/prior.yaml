@@ -24,6 +24,8 @@ module:
   channels_last: true
   small_map_wgrad: ${model.small_map_wgrad}
   init_rotation: ${model.init_rotation}
+  rotation: ${model.rotation}
+  lambda_readout: ${loss.lambda_readout}
 # Overrides merged onto the trainer config for this stage.
 trainer:
   # departure: the paper trains 100 epochs (paper_resnet50 does). Of the CPU default's 18 epochs stage I gets 14

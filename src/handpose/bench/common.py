@@ -148,7 +148,7 @@ def autocast_dtype(precision: str) -> torch.dtype | None:
 class PlainLoop:
     """A stage's training step written as a plain PyTorch loop on the same module: no Trainer, no logging.
 
-    Stages I and II: ``predict_joints`` → ``supervised_losses`` → ``backward`` → Adam step (the optimiser the
+    Stages I and II: the forward → the stage's ``supervised_terms`` → ``backward`` → Adam step (the optimiser the
     stage's ``configure_optimizers`` builds; the cosine schedule steps per epoch, so no per-step work is left out).
     Stage III (manual optimisation, :class:`~handpose.stages.AdversarialStage`) has no automatic step to call: its
     ``training_step`` fetches ``self.optimizers()`` and steps through ``manual_backward`` and ``clip_gradients``,
@@ -190,12 +190,9 @@ class PlainLoop:
                 self.critic_update(pred, batch)
                 self.generator_update(pred, batch)
             return
-        from handpose.losses import supervised_losses
-
         m = self.module
         with self.autocast():
-            pred3d, pred2d = m.predict_joints(batch)
-            loss = supervised_losses(pred3d, pred2d, batch, **m.loss_weights())["loss"]
+            loss = m.supervised_terms(m(m._image(batch)), batch)["loss"]
         m._guard_finite(loss, batch_idx)
         opt = self.optimizers[0]
         opt.zero_grad(set_to_none=True)

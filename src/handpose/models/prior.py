@@ -13,16 +13,18 @@ import torch
 from torch import Tensor, nn
 
 from handpose.hand.hand_model import NUM_BETAS, HandModel
+from handpose.hand.skeleton import NUM_JOINTS
 from handpose.models.backbone import ResNetEncoder
 from handpose.models.conv import DEFAULT_MAX_POSITIONS
-from handpose.models.rotation import matrix_to_rot6d, rot6d_to_matrix
+from handpose.models.rotation import matrix_to_rot6d, rot6d_to_matrix, rotation_between_palms
 
 
 @dataclass
 class PriorOutput:
     """``joints3d`` (B, 21, 3) mm root-relative; ``joints2d`` (B, 21, 2) crop px; ``vertices`` (B, V, 3) mm
     root-relative; ``features`` (B, F); MANO parameters ``global_orient`` (B, 3, 3), ``hand_pose`` (B, P),
-    ``betas`` (B, 10); ``camera`` (B, 3) = (s px/mm, tx px, ty px)."""
+    ``betas`` (B, 10); ``camera`` (B, 3) = (s px/mm, tx px, ty px); ``readout`` (B, 21, 3) mm root-relative: the
+    joints the regressor reads out directly with ``rotation="readout"`` (None otherwise)."""
 
     joints3d: Tensor
     joints2d: Tensor
@@ -32,6 +34,7 @@ class PriorOutput:
     hand_pose: Tensor
     betas: Tensor
     camera: Tensor
+    readout: Tensor | None = None
 
 
 def weak_perspective(joints3d: Tensor, camera: Tensor) -> Tensor:
@@ -39,29 +42,72 @@ def weak_perspective(joints3d: Tensor, camera: Tensor) -> Tensor:
     return camera[:, None, :1] * joints3d[..., :2] + camera[:, None, 1:3]
 
 
-class ManoRegressor(nn.Module):
-    """``(B, F)`` → rotation (6D), hand pose (P), betas (10), camera (3), through a two-layer MLP."""
+#: ``rotation`` of :class:`ManoRegressor`: the 6D output, or fitted to directly read-out joints.
+ROTATIONS = ("6d", "readout")
+#: Units of the read-out joints (as the direct-regression control's head): the layer outputs hundreds of mm.
+READOUT_SCALE_MM = 100.0
 
-    def __init__(self, feature_dim: int, pose_dim: int, hidden: int = 512, dropout: float = 0.0) -> None:
+
+class ManoRegressor(nn.Module):
+    """``(B, F)`` → rotation, hand pose (P), betas (10), camera (3), through a two-layer MLP.
+
+    ``rotation="6d"``: the global rotation is a 6D output (Zhou et al., CVPR 2019). ``rotation="readout"`` (not in
+    the paper): a linear layer beside the MANO outputs reads the 21 root-relative joints out directly, as a
+    direct-regression head does, and the global rotation is the one that turns ``template``'s palm onto the read-out's
+    palm (:func:`~handpose.models.rotation.rotation_between_palms`); the stage supervises the read-out with L_pose
+    (``lambda_readout``). MANO's pose and shape still make the prior joints, so the prior stays a hand.
+    """
+
+    def __init__(
+        self,
+        feature_dim: int,
+        pose_dim: int,
+        hidden: int = 512,
+        dropout: float = 0.0,
+        rotation: str = "6d",
+        template: Tensor | None = None,
+    ) -> None:
         super().__init__()
-        self.pose_dim = pose_dim
+        if rotation not in ROTATIONS:
+            raise ValueError(f"model.rotation must be one of {ROTATIONS}, got {rotation!r}")
+        if rotation == "readout" and (template is None or tuple(template.shape) != (NUM_JOINTS, 3)):
+            raise ValueError("rotation='readout' needs the hand model's (21, 3) template joints")
+        self.pose_dim, self.rotation = pose_dim, rotation
+        self.rot_dim = 6 if rotation == "6d" else 0
         self.mlp = nn.Sequential(nn.Linear(feature_dim, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout))
-        self.out = nn.Linear(hidden, 6 + pose_dim + NUM_BETAS + 3)
+        self.out = nn.Linear(hidden, self.rot_dim + pose_dim + NUM_BETAS + 3)
         # Start at the mean hand, identity rotation, unit camera: a sane prior on step 0.
         nn.init.xavier_uniform_(self.out.weight, gain=0.01)
         with torch.no_grad():
             self.out.bias.zero_()
-            self.out.bias[:6] = torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0])
+        self.readout: nn.Linear | None = None
+        if rotation == "readout":
+            self.register_buffer("template", template.detach().float().clone(), persistent=False)
+            self.readout = nn.Linear(hidden, NUM_JOINTS * 3)
+            nn.init.xavier_uniform_(self.readout.weight, gain=0.01)
+        self.set_start_rotation(torch.eye(3))
 
     @torch.no_grad()
     def set_start_rotation(self, rotation: Tensor) -> None:
-        """Start at ``rotation`` ``(3, 3)`` instead of the identity: the 6D part of the output bias."""
-        self.out.bias[:6] = matrix_to_rot6d(torch.as_tensor(rotation, dtype=self.out.bias.dtype))
+        """Start at ``rotation`` ``(3, 3)``: the 6D part of the output bias, or the read-out's bias (the template
+        turned by ``rotation``)."""
+        rotation = torch.as_tensor(rotation, dtype=self.out.bias.dtype, device=self.out.bias.device)
+        if self.readout is None:
+            self.out.bias[:6] = matrix_to_rot6d(rotation)
+        else:
+            self.readout.bias.copy_((self.template @ rotation.T).reshape(-1) / READOUT_SCALE_MM)
 
-    def forward(self, features: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        x = self.out(self.mlp(features)).float()
-        p = self.pose_dim
-        return rot6d_to_matrix(x[:, :6]), x[:, 6 : 6 + p], x[:, 6 + p : 6 + p + NUM_BETAS], x[:, 6 + p + NUM_BETAS :]
+    def forward(self, features: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor | None]:
+        """``(rotation (B, 3, 3), hand pose, betas, camera, read-out joints (B, 21, 3) mm or None)``."""
+        hidden = self.mlp(features)
+        x = self.out(hidden).float()
+        r, p = self.rot_dim, self.pose_dim
+        pose, betas, cam = x[:, r : r + p], x[:, r + p : r + p + NUM_BETAS], x[:, r + p + NUM_BETAS :]
+        if self.readout is None:
+            return rot6d_to_matrix(x[:, :6]), pose, betas, cam, None
+        joints = self.readout(hidden).float().view(-1, NUM_JOINTS, 3) * READOUT_SCALE_MM
+        joints = joints - joints[:, :1]
+        return rotation_between_palms(self.template, joints), pose, betas, cam, joints
 
 
 class PriorNet(nn.Module):
@@ -72,6 +118,7 @@ class PriorNet(nn.Module):
         backbone: ResNet name; ``weights``: torchvision weights name or None (random init).
         image_size: crop side in px (sets the camera's centre); ``camera_scale``: ``s0`` in px/mm.
         small_map_wgrad: see :class:`~handpose.models.backbone.ResNetEncoder`.
+        rotation: ``"6d"`` or ``"readout"`` (:class:`ManoRegressor`; the template is the hand model's mean hand).
     """
 
     def __init__(
@@ -84,11 +131,18 @@ class PriorNet(nn.Module):
         camera_scale: float = 0.4,
         dropout: float = 0.0,
         small_map_wgrad: int = DEFAULT_MAX_POSITIONS,
+        rotation: str = "6d",
     ) -> None:
         super().__init__()
         self.encoder = ResNetEncoder(backbone, weights, small_map_wgrad)
         self.hand_model = hand_model
-        self.regressor = ManoRegressor(self.encoder.feature_dim, hand_model.pose_dim, head_hidden, dropout)
+        template = None
+        if rotation == "readout":
+            with torch.no_grad():  # the mean hand (zero pose and shape) in the model's frame, root-relative
+                rest = hand_model(torch.eye(3)[None], torch.zeros(1, hand_model.pose_dim), torch.zeros(1, NUM_BETAS))
+                template = (rest.joints - rest.joints[:, :1])[0].float()
+        self.regressor = ManoRegressor(self.encoder.feature_dim, hand_model.pose_dim, head_hidden, dropout, rotation,
+                                       template)  # fmt: skip
         self.image_size, self.camera_scale = image_size, camera_scale
 
     @property
@@ -97,7 +151,7 @@ class PriorNet(nn.Module):
 
     def forward(self, image: Tensor) -> PriorOutput:
         features = self.encoder(image)
-        rot, hand_pose, betas, cam = self.regressor(features)
+        rot, hand_pose, betas, cam, readout = self.regressor(features)
         out = self.hand_model(rot, hand_pose, betas)
         root = out.joints[:, :1]
         joints3d, vertices = out.joints - root, out.vertices - root
@@ -106,4 +160,4 @@ class PriorNet(nn.Module):
         trans = centre * (1.0 + cam[:, 1:3])
         camera = torch.cat([scale, trans], dim=1)
         joints2d = weak_perspective(joints3d, camera)
-        return PriorOutput(joints3d, joints2d, vertices, features.float(), rot, hand_pose, betas, camera)
+        return PriorOutput(joints3d, joints2d, vertices, features.float(), rot, hand_pose, betas, camera, readout)

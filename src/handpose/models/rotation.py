@@ -16,6 +16,31 @@ def rot6d_to_matrix(x: Tensor) -> Tensor:
     return torch.stack([b1, b2, b3], dim=-1)
 
 
+#: Canonical indices of the wrist and the bases (MCP joints) of the index, middle, ring and little fingers.
+PALM_FRAME_JOINTS = (0, 5, 9, 13, 17)
+
+
+def palm_frame(joints: Tensor) -> Tensor:
+    """``(..., 21, 3)`` joints (canonical order) → ``(..., 3, 3)``: an orthonormal frame of the palm (columns).
+
+    The first axis runs along the palm: the sum of the four wrist → finger-base vectors (index to little); the
+    second across it: index base minus little base, made orthogonal to the first (Gram–Schmidt, as
+    :func:`rot6d_to_matrix`); the third is their cross product. The thumb is left out (its base moves with
+    the thumb's own articulation in many annotations). A rotation of the joints about any point turns the frame
+    with them: ``palm_frame(joints @ R.T) = R @ palm_frame(joints)``.
+    """
+    wrist, index, middle, ring, little = (joints[..., i, :] for i in PALM_FRAME_JOINTS)
+    along = index + middle + ring + little - 4.0 * wrist
+    return rot6d_to_matrix(torch.cat([along, index - little], dim=-1))
+
+
+def rotation_between_palms(template: Tensor, joints: Tensor) -> Tensor:
+    """``(21, 3)`` template joints and ``(..., 21, 3)`` joints → ``(..., 3, 3)``: the rotation that turns the
+    template's palm frame onto that of ``joints`` (``R = F_joints F_templateᵀ``). Exact for a turned copy of the
+    template; differentiable, and built from normalisations and cross products only (exports to ONNX)."""
+    return palm_frame(joints) @ palm_frame(template).transpose(-1, -2)
+
+
 def matrix_to_rot6d(rotation: Tensor) -> Tensor:
     """``(..., 3, 3)`` → ``(..., 6)``: the first two columns, the inverse of :func:`rot6d_to_matrix` on rotations."""
     return torch.cat([rotation[..., :, 0], rotation[..., :, 1]], dim=-1)

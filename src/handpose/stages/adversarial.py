@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from handpose.losses import supervised_losses, wasserstein_critic_loss, wasserstein_generator_loss
+from handpose.losses import wasserstein_critic_loss, wasserstein_generator_loss
 from handpose.models.critic import build_critic
 from handpose.stages.base import Prediction, adam
 from handpose.stages.generator import GeneratorStage
@@ -166,7 +166,7 @@ class AdversarialStage(GeneratorStage):
     def generator_loss(self, pred: Prediction, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor], Tensor]:
         """The generator's loss: supervised terms + λ_wass·(−D(fake)) on the 3D-labelled hands; ``(loss, terms, adv)``."""
         has3d = batch["has3d"].bool()
-        terms = supervised_losses(pred.joints3d, pred.joints2d, batch, **self.loss_weights())
+        terms = self.supervised_terms(pred, batch)
         if has3d.any():
             features = pred.prior.features.detach()[has3d]
             with torch.autocast(device_type=self.device.type, enabled=False):

@@ -19,7 +19,7 @@ import torch
 from torch import Tensor
 
 from handpose.hand.hand_model import NUM_BETAS, HandModel
-from handpose.losses import supervised_losses
+from handpose.losses import pose_loss, supervised_losses
 from handpose.data.sample import joints3d_to_camera, to_original_image
 from handpose.metrics.keypoint import MultiProtocolMetric, flatten_scalars
 from handpose.metrics.protocols import PROTOCOLS, applicable_protocols
@@ -191,6 +191,11 @@ class HandPoseStage(L.LightningModule):
             ``"identity"`` (the hand model's own frame) or ``"data"`` (the mean orientation of the training set's
             3D hands, computed when fitting starts: :meth:`start_at_data_orientation`). A stage initialised from a
             checkpoint (``init_from``, ``resume``) keeps the checkpoint's weights.
+        rotation: how the MANO regressor makes the global rotation: ``"6d"`` (its 6D output) or ``"readout"`` (fitted
+            to the palm of 21 joints it also reads out directly; :class:`~handpose.models.prior.ManoRegressor`; not in
+            the paper).
+        lambda_readout: with ``rotation="readout"``, the weight of L_pose on the read-out joints, added to every
+            supervised loss of the stage (training and validation); 0 trains the read-out only through the rotation.
     """
 
     def __init__(
@@ -218,9 +223,13 @@ class HandPoseStage(L.LightningModule):
         channels_last: bool = True,
         small_map_wgrad: int = DEFAULT_MAX_POSITIONS,
         init_rotation: str = "identity",
+        rotation: str = "6d",
+        lambda_readout: float = 1.0,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
+        if not lambda_readout >= 0:
+            raise ValueError(f"lambda_readout must be >= 0, got {lambda_readout!r}")
         if init_rotation not in INIT_ROTATIONS:
             raise ValueError(f"init_rotation must be one of {INIT_ROTATIONS}, got {init_rotation!r}")
         # True once load_weights_from copied a checkpoint's tensors in (init_rotation then leaves them alone)
@@ -232,7 +241,8 @@ class HandPoseStage(L.LightningModule):
         # Camera scale prior: crop px per mm for a ~150 mm hand box enlarged by scale_factor to fill the crop.
         camera_scale = image_size / (scale_factor * 150.0)
         self.prior = PriorNet(
-            HandModel(**(hand_model or {})), backbone, weights, head_hidden, image_size, camera_scale, dropout, small_map_wgrad
+            HandModel(**(hand_model or {})), backbone, weights, head_hidden, image_size, camera_scale, dropout, small_map_wgrad,
+            rotation,
         )
         if channels_last:
             self.prior.encoder.to(memory_format=torch.channels_last)
@@ -333,10 +343,19 @@ class HandPoseStage(L.LightningModule):
         hp = self.hparams
         return {"lambda_pose": hp.lambda_pose, "lambda_proj": hp.lambda_proj, "lambda_len": hp.lambda_len, "lambda_dir": hp.lambda_dir}
 
+    def supervised_terms(self, pred: Prediction, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        """:func:`~handpose.losses.supervised_losses` of the stage's prediction, plus (``rotation="readout"``) the
+        read-out joints' L_pose as ``readout``, weighted by ``lambda_readout`` into ``loss``."""
+        terms = supervised_losses(pred.joints3d, pred.joints2d, batch, **self.loss_weights())
+        readout = getattr(pred.prior, "readout", None)
+        if readout is not None:
+            terms["readout"] = pose_loss(readout, batch["joints3d"], batch["valid3d"].bool(), batch["has3d"].bool())
+            terms["loss"] = terms["loss"] + self.hparams.get("lambda_readout", 1.0) * terms["readout"]
+        return terms
+
     # -- training ----------------------------------------------------------------------------------------------
     def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
-        pred3d, pred2d = self.predict_joints(batch)
-        terms = supervised_losses(pred3d, pred2d, batch, **self.loss_weights())
+        terms = self.supervised_terms(self(self._image(batch)), batch)
         self._guard_finite(terms["loss"], batch_idx)
         self.log_dict({f"train/{k}": v.detach() for k, v in terms.items()}, prog_bar=False, on_step=True, on_epoch=True,
                       batch_size=batch["image"].shape[0])  # fmt: skip
@@ -356,7 +375,7 @@ class HandPoseStage(L.LightningModule):
 
     def validation_step(self, batch: dict[str, Tensor], batch_idx: int) -> None:
         pred = self(self._image(batch))
-        terms = supervised_losses(pred.joints3d, pred.joints2d, batch, **self.loss_weights())
+        terms = self.supervised_terms(pred, batch)
         self.log("val/loss", terms["loss"], batch_size=batch["image"].shape[0])
         self._evaluate_batch(self.val_metric, batch, pred)
 
@@ -560,7 +579,8 @@ class HandPoseStage(L.LightningModule):
 
 #: Hyper-parameters that decide a stage's tensors, compared when a checkpoint does not fit (``init_from``).
 ARCHITECTURE_KEYS = (
-    "backbone", "head_hidden", "hand_model", "deformation", "deformation_options", "critic", "critic_options",
+    "backbone", "head_hidden", "hand_model", "rotation", "deformation", "deformation_options", "critic",
+    "critic_options",
 )  # fmt: skip
 
 
