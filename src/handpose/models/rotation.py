@@ -25,9 +25,9 @@ def palm_frame(joints: Tensor) -> Tensor:
 
     The first axis runs along the palm: the sum of the four wrist → finger-base vectors (index to little); the
     second across it: index base minus little base, made orthogonal to the first (Gram–Schmidt, as
-    :func:`rot6d_to_matrix`); the third is their cross product. The thumb is left out (its base moves with
-    the thumb's own articulation in many annotations). A rotation of the joints about any point turns the frame
-    with them: ``palm_frame(joints @ R.T) = R @ palm_frame(joints)``.
+    :func:`rot6d_to_matrix`); the third is their cross product. The thumb is left out: its first keypoint moves
+    with the thumb's own (carpometacarpal) articulation, the four finger bases far less. A rotation of the joints
+    about any point turns the frame with them: ``palm_frame(joints @ R.T) = R @ palm_frame(joints)``.
     """
     wrist, index, middle, ring, little = (joints[..., i, :] for i in PALM_FRAME_JOINTS)
     along = index + middle + ring + little - 4.0 * wrist
