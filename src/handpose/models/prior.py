@@ -42,6 +42,15 @@ def weak_perspective(joints3d: Tensor, camera: Tensor) -> Tensor:
     return camera[:, None, :1] * joints3d[..., :2] + camera[:, None, 1:3]
 
 
+@torch.no_grad()
+def mean_hand_joints(hand_model: HandModel, rotation: Tensor | None = None, device: torch.device | str = "cpu") -> Tensor:
+    """``(21, 3)`` mm root-relative: ``hand_model``'s mean pose (zero pose coefficients and shape), turned by
+    ``rotation`` ``(3, 3)`` (identity if None), on ``device`` (where the hand model's arrays are)."""
+    rot = torch.eye(3, device=device)[None] if rotation is None else rotation.to(device).float()[None]
+    out = hand_model(rot, torch.zeros(1, hand_model.pose_dim, device=device), torch.zeros(1, NUM_BETAS, device=device))
+    return (out.joints - out.joints[:, :1])[0].float()
+
+
 #: ``rotation`` of :class:`ManoRegressor`: the 6D output, or fitted to directly read-out joints.
 ROTATIONS = ("6d", "readout")
 #: Units of the read-out joints (as the direct-regression control's head): the layer outputs hundreds of mm.
@@ -72,7 +81,7 @@ class ManoRegressor(nn.Module):
             raise ValueError(f"model.rotation must be one of {ROTATIONS}, got {rotation!r}")
         if rotation == "readout" and (template is None or tuple(template.shape) != (NUM_JOINTS, 3)):
             raise ValueError("rotation='readout' needs the hand model's (21, 3) template joints")
-        self.pose_dim, self.rotation = pose_dim, rotation
+        self.pose_dim = pose_dim
         self.rot_dim = 6 if rotation == "6d" else 0
         self.mlp = nn.Sequential(nn.Linear(feature_dim, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout))
         self.out = nn.Linear(hidden, self.rot_dim + pose_dim + NUM_BETAS + 3)
@@ -136,11 +145,7 @@ class PriorNet(nn.Module):
         super().__init__()
         self.encoder = ResNetEncoder(backbone, weights, small_map_wgrad)
         self.hand_model = hand_model
-        template = None
-        if rotation == "readout":
-            with torch.no_grad():  # the mean hand (zero pose and shape) in the model's frame, root-relative
-                rest = hand_model(torch.eye(3)[None], torch.zeros(1, hand_model.pose_dim), torch.zeros(1, NUM_BETAS))
-                template = (rest.joints - rest.joints[:, :1])[0].float()
+        template = mean_hand_joints(hand_model) if rotation == "readout" else None
         self.regressor = ManoRegressor(self.encoder.feature_dim, hand_model.pose_dim, head_hidden, dropout, rotation,
                                        template)  # fmt: skip
         self.image_size, self.camera_scale = image_size, camera_scale

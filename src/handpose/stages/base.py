@@ -18,13 +18,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from handpose.hand.hand_model import NUM_BETAS, HandModel
+from handpose.hand.hand_model import HandModel
 from handpose.losses import pose_loss, supervised_losses
 from handpose.data.sample import joints3d_to_camera, to_original_image
 from handpose.metrics.keypoint import MultiProtocolMetric, flatten_scalars
 from handpose.metrics.protocols import PROTOCOLS, applicable_protocols
 from handpose.models.conv import DEFAULT_MAX_POSITIONS
-from handpose.models.prior import PriorNet, PriorOutput
+from handpose.models.prior import PriorNet, PriorOutput, mean_hand_joints
 from handpose.models.rotation import mean_orientation
 
 log = logging.getLogger(__name__)
@@ -315,10 +315,7 @@ class HandPoseStage(L.LightningModule):
     def start_pose(self, rotation: Tensor | None = None) -> Tensor:
         """``(21, 3)`` mm root-relative: the hand model's mean pose (zero pose coefficients and shape), turned by
         ``rotation`` (identity if None): what the untrained regressor outputs."""
-        hm, device = self.prior.hand_model, self.device
-        rot = torch.eye(3, device=device)[None] if rotation is None else rotation.to(device).float()[None]
-        out = hm(rot, torch.zeros(1, hm.pose_dim, device=device), torch.zeros(1, NUM_BETAS, device=device))
-        return (out.joints - out.joints[:, :1])[0].float()
+        return mean_hand_joints(self.prior.hand_model, rotation, self.device)
 
     def set_start_rotation(self, rotation: Tensor) -> None:
         """Make the untrained model's output start at ``rotation`` ``(3, 3)``."""
@@ -347,9 +344,8 @@ class HandPoseStage(L.LightningModule):
         """:func:`~handpose.losses.supervised_losses` of the stage's prediction, plus (``rotation="readout"``) the
         read-out joints' L_pose as ``readout``, weighted by ``lambda_readout`` into ``loss``."""
         terms = supervised_losses(pred.joints3d, pred.joints2d, batch, **self.loss_weights())
-        readout = getattr(pred.prior, "readout", None)
-        if readout is not None:
-            terms["readout"] = pose_loss(readout, batch["joints3d"], batch["valid3d"].bool(), batch["has3d"].bool())
+        if pred.prior.readout is not None:
+            terms["readout"] = pose_loss(pred.prior.readout, batch["joints3d"], batch["valid3d"].bool(), batch["has3d"].bool())
             terms["loss"] = terms["loss"] + self.hparams.get("lambda_readout", 1.0) * terms["readout"]
         return terms
 
