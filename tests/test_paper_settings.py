@@ -26,8 +26,10 @@ def test_paper_experiments_use_official_mano_and_the_paper_training_rules(experi
     cfg = compose_train([f"+experiment={experiment}"], output_dir=str(tmp_path))
     assert cfg.hand_model.source == "mano"
     assert cfg.model.deformation_options.feature_reduce is None  # F itself at every node (Eq. 5)
+    assert cfg.model.rotation == "6d"  # the regressor outputs MANO's global rotation itself
     for name in PAPER_STAGES:
         stage = cfg.stage[name]
+        assert stage.module.rotation == "6d", name
         assert stage.module.scheduler == "none", name
         assert stage.module.lr == pytest.approx(PAPER_LR[name]), name
         assert stage.select == "last", name
@@ -96,6 +98,7 @@ def test_paper_experiment_builds_with_a_mano_format_file(experiment, mano_file, 
         module = hydra.utils.instantiate(cfg.stage[name].module, _convert_="all")
         assert module.prior.hand_model.description.startswith("mano hand model (778 vertices)")
         assert module.hparams.hand_model["path"] == mano_file
+        assert module.prior.regressor.readout is None  # no joint read-out: the paper's regressor
         if name != "prior":
             assert isinstance(module.deform, DeformationGCN)
             assert isinstance(module.deform.feature_reduce, torch.nn.Identity)  # no 2048 → 64 projection

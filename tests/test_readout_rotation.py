@@ -1,6 +1,7 @@
 """The global rotation fitted to read-out joints (``model.rotation=readout``): the palm frame and the rotation between
 two palms against scipy, the regressor's start, the stage's read-out loss against a hand-written L_pose, that the
-default (``6d``) keeps its parameters, training reaches the read-out layer, and the ONNX export still matches."""
+paper's kind (``6d``) keeps its parameters, which configs select which, training reaches the read-out layer, and the
+ONNX export still matches."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from handpose.losses import supervised_losses
 from handpose.models.prior import ManoRegressor
 from handpose.models.rotation import palm_frame, rotation_between_palms
 from handpose.stages import GeneratorStage, PriorStage
-from tests.helpers import random_batch
+from tests.helpers import compose_train, random_batch
 
 SIZE = 32
 
@@ -77,7 +78,22 @@ def test_readout_regressor_starts_where_the_6d_one_does():
     torch.testing.assert_close(pb.joints3d, pa.joints3d, atol=0.5, rtol=0)
 
 
-def test_the_default_keeps_its_parameters_and_a_bad_value_is_named():
+def test_the_default_reads_out_and_the_paper_rules_keep_the_6d_output(tmp_path):
+    stages = ("prior", "generator", "adversarial")
+    default = compose_train([], output_dir=str(tmp_path))
+    assert default.model.rotation == "readout"
+    assert all(default.stage[s].module.rotation == "readout" for s in stages)
+    assert default.stage.prior.module.lambda_readout == default.loss.lambda_readout == 1.0
+    for overrides in (["rules=paper"], ["+experiment=table2/stages"], ["rules=paper", "model=resnet50"]):
+        cfg = compose_train(overrides, output_dir=str(tmp_path))
+        assert cfg.model.rotation == "6d", overrides
+        assert all(cfg.stage[s].module.rotation == "6d" for s in stages), overrides
+    # the option still wins over the rules on the command line, either way
+    assert compose_train(["rules=paper", "model.rotation=readout"], output_dir=str(tmp_path)).model.rotation == "readout"
+    assert compose_train(["model.rotation=6d"], output_dir=str(tmp_path)).stage.prior.module.rotation == "6d"
+
+
+def test_the_6d_regressor_keeps_its_parameters_and_a_bad_value_is_named():
     six_d = ManoRegressor(16, 45)
     assert six_d.readout is None and six_d.out.out_features == 6 + 45 + 10 + 3
     assert not any("readout" in k or "template" in k for k in six_d.state_dict())

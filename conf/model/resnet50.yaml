@@ -13,10 +13,11 @@ small_map_wgrad: 4
 # head starts at the same pose): identity (the hand model's own frame) or data (the mean orientation of the training
 # set's 3D hands). The paper does not say.
 init_rotation: identity
-# How the MANO regressor makes the global rotation: 6d (a 6D output, Zhou et al. 2019) or readout (not in the paper:
-# the regressor also reads the 21 joints out directly, supervised with L_pose at loss.lambda_readout, and the rotation
-# is the one that turns the mean hand's palm onto the read-out's; docs/benchmark.md).
-rotation: 6d
+# How the MANO regressor makes the global rotation: readout (the regressor also reads the 21 root-relative joints out
+# directly, supervised with L_pose at loss.lambda_readout, and the rotation is the one that turns the mean hand's
+# palm onto the read-out's: stage I 2.5 mm lower at the default's budget, docs/benchmark.md) or 6d (a 6D output, Zhou
+# et al. 2019: the paper's kind of regressor, which outputs MANO's rotation itself; rules=paper selects it).
+rotation: readout   # departure: the paper's regressor outputs the rotation (6d)
 # Stage II deformation: "gcn" (residual graph network, the paper) or "fc" (ablation).
 deformation: gcn
 # The frame the deformation works in: camera (the prior's output as it is) or hand (turned by the prior's global
