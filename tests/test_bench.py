@@ -128,6 +128,22 @@ def test_only_rejects_unknown_names_and_matches_prefixes():
     assert main(["--only", "nonsense"]) == 2
 
 
+@pytest.mark.parametrize("configured", ["readout", "6d"])
+def test_the_rotation_figure_puts_the_readout_copy_on_side_a(configured):
+    from handpose.bench.precision import comparisons, variants
+
+    copies = variants("32-true", configured)
+    other = copies["other_rotation"]
+    assert other["rotation"] == ("6d" if configured == "readout" else "readout")
+    # every other setting of that copy is the base copy's
+    assert {**other, "rotation": None} == copies["base"]
+    assert all(v["rotation"] is None for name, v in copies.items() if name != "other_rotation")
+    figures = {suffix: (a, b) for suffix, _, a, b, _ in comparisons("32-true", configured)}
+    a, b = figures["readout_rotation"]
+    rotation_of = {name: copies[name]["rotation"] or configured for name in (a, b)}
+    assert rotation_of == {a: "readout", b: "6d"}
+
+
 def test_torchvision_pipeline_reproduces_the_builder_geometry():
     """The comparison in data.pipeline is fair only if both pipelines place the same crop: with the same draws the
     joints agree to rounding, for right and (mirrored) left hands."""

@@ -89,7 +89,8 @@ def test_the_default_reads_out_and_the_paper_rules_keep_the_6d_output(tmp_path):
         assert cfg.model.rotation == "6d", overrides
         assert all(cfg.stage[s].module.rotation == "6d" for s in stages), overrides
     # the option still wins over the rules on the command line, either way
-    assert compose_train(["rules=paper", "model.rotation=readout"], output_dir=str(tmp_path)).model.rotation == "readout"
+    paper_readout = compose_train(["rules=paper", "model.rotation=readout"], output_dir=str(tmp_path))
+    assert paper_readout.model.rotation == "readout"
     assert compose_train(["model.rotation=6d"], output_dir=str(tmp_path)).stage.prior.module.rotation == "6d"
 
 

@@ -1,8 +1,9 @@
 """Precision and layout per stage: bf16 autocast vs fp32, channels-last vs contiguous (NCHW) encoder input,
-``torch.compile`` of the encoder vs eager, and the small-map weight gradient as one matrix product vs the library's
-kernel — each with the validation EPE after the same short training.
+``torch.compile`` of the encoder vs eager, the small-map weight gradient as one matrix product vs the library's
+kernel, and the prior's global rotation from read-out joints vs the regressor's 6D output — each with the validation
+EPE after the same short training.
 
-Five copies of the stage start from the same seed (the same initial weights) and train in lockstep on the same
+Six copies of the stage start from the same seed (the same initial weights) and train in lockstep on the same
 batches of the synthetic training set, one step each per batch in rotating order, with the plain PyTorch loop
 (:class:`~handpose.bench.common.PlainLoop`); every step is timed, the first ``warmup`` steps (which include
 compilation for the compiled copy) are not counted. Then each copy is evaluated on the validation split in its own
@@ -17,7 +18,10 @@ each around the stage's ``trainer.precision`` — by default what it resolves to
   weights; compiling the eval-mode graph again would take as long as the first compile);
 * ``library_wgrad``: the default with ``small_map_wgrad=0``: every convolution's weight gradient from the library's
   kernel (:mod:`handpose.models.conv`; the default takes it as one matrix product on maps of ≤ 4 positions, in fp32
-  only, so under bf16 the two copies compute alike).
+  only, so under bf16 the two copies compute alike);
+* ``other_rotation``: the default with the other ``model.rotation`` (``6d`` where the config reads the rotation out,
+  as the CPU default does; ``readout`` where it is ``6d``): what the read-out layer and the palm-frame rotation cost
+  a step, and what they change in a short training.
 
 Where bf16 is emulated (a CPU without AMX or AVX-512 BF16, where a bf16 step takes about ten times an fp32 one), the
 bf16 copy is timed over its first :data:`EMULATED_STEPS` steps only and not evaluated: its figure keeps the step-time
@@ -42,23 +46,25 @@ from handpose.bench.core import Context, Unit, figure, skipped, timed_side
 EMULATED_STEPS = 8
 
 
-def variants(default: str) -> dict[str, dict[str, Any]]:
-    """The five copies around the machine's default precision ``default`` (``bf16-mixed`` or ``32-true``);
-    ``small_map_wgrad`` None keeps the configured value."""
+def variants(default: str, rotation: str = "readout") -> dict[str, dict[str, Any]]:
+    """The six copies around the machine's default precision ``default`` (``bf16-mixed`` or ``32-true``) and the
+    configured ``model.rotation``; ``small_map_wgrad`` and ``rotation`` None keep the configured value."""
     other = "32-true" if default == "bf16-mixed" else "bf16-mixed"
-    same = {"channels_last": True, "compile": False, "small_map_wgrad": None}
+    same = {"channels_last": True, "compile": False, "small_map_wgrad": None, "rotation": None}
     return {
         "base": {"precision": default, **same},
         "other": {"precision": other, **same},
         "nchw": {"precision": default, **same, "channels_last": False},
         "compiled": {"precision": default, **same, "compile": True},
         "library_wgrad": {"precision": default, **same, "small_map_wgrad": 0},
+        "other_rotation": {"precision": default, **same, "rotation": "6d" if rotation == "readout" else "readout"},
     }
 
 
-def comparisons(default: str) -> list[tuple[str, str, str, str, str]]:
+def comparisons(default: str, rotation: str = "readout") -> list[tuple[str, str, str, str, str]]:
     """(figure suffix, title, side a, side b, what the ratio means) for the copies of :func:`variants`."""
     bf16, fp32 = ("base", "other") if default == "bf16-mixed" else ("other", "base")
+    readout, six_d = ("base", "other_rotation") if rotation == "readout" else ("other_rotation", "base")
     short = "bf16" if default == "bf16-mixed" else "fp32"
     return [
         ("bf16_vs_fp32", "bf16 autocast vs fp32", bf16, fp32, "bf16 step time / fp32 step time"),
@@ -82,6 +88,13 @@ def comparisons(default: str) -> list[tuple[str, str, str, str, str]]:
             "base",
             "library_wgrad",
             f"step time with / without the matrix-product weight gradient on small maps (both {short})",
+        ),
+        (
+            "readout_rotation",
+            "global rotation from read-out joints vs the regressor's 6D output",
+            readout,
+            six_d,
+            f"step time with the read-out rotation / with the 6D output (both {short})",
         ),
     ]
 
@@ -111,7 +124,8 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
     if default not in ("bf16-mixed", "32-true"):
         default = auto_precision("cpu")
     emulated = not cpu_has_native_bf16()
-    copies = variants(default)
+    rotation = str(cfg.model.rotation)
+    copies = variants(default, rotation)
     names = [n for n in copies if not (ctx.quick and copies[n]["compile"])]
     compile_note: str | None = (
         "skipped under --quick: compiling the encoder takes about a minute per stage on a "
@@ -124,6 +138,8 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
         for name in names:
             v = copies[name]
             extra = {} if v["small_map_wgrad"] is None else {"small_map_wgrad": v["small_map_wgrad"]}
+            if v["rotation"] is not None:
+                extra["rotation"] = v["rotation"]
             modules[name] = common.build_stage(cfg, stage, channels_last=v["channels_last"], **extra)
             if v["compile"]:
                 modules[name].prior.encoder.compile()
@@ -173,21 +189,23 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
         "seed": int(cfg.seed),
         "val_batches": "all" if val_limit is None else val_limit,
         "default_precision": default,
+        "rotation": rotation,
         "bf16_native": not emulated,
     }
     out = []
-    for suffix, title, a, b, meaning in comparisons(default):
+    for suffix, title, a, b, meaning in comparisons(default, rotation):
         fig_id = f"precision.{stage}.{suffix}"
         if a not in times or b not in times or not times[a] or not times[b]:
             out.append(skipped(ctx, fig_id, f"stage {stage}: {title}", compile_note or "not measured"))
             continue
 
-        def side(name: str) -> dict[str, Any]:
+        def side(name: str, suffix: str = suffix) -> dict[str, Any]:
             v = copies[name]
             label = (
                 f"{v['precision']}, {'channels-last' if v['channels_last'] else 'NCHW'}"
                 + (", compiled" if v["compile"] else "")
                 + (", library weight gradient" if v["small_map_wgrad"] == 0 else "")
+                + (f", rotation {v['rotation'] or rotation}" if suffix == "readout_rotation" else "")
             )
             return timed_side(label, times[name], "ms/step", epe_mm=epe[name])
 
