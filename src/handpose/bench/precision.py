@@ -46,7 +46,7 @@ from handpose.bench.core import Context, Unit, figure, skipped, timed_side
 EMULATED_STEPS = 8
 
 
-def variants(default: str, rotation: str = "readout") -> dict[str, dict[str, Any]]:
+def variants(default: str, rotation: str) -> dict[str, dict[str, Any]]:
     """The six copies around the machine's default precision ``default`` (``bf16-mixed`` or ``32-true``) and the
     configured ``model.rotation``; ``small_map_wgrad`` and ``rotation`` None keep the configured value."""
     other = "32-true" if default == "bf16-mixed" else "bf16-mixed"
@@ -61,7 +61,7 @@ def variants(default: str, rotation: str = "readout") -> dict[str, dict[str, Any
     }
 
 
-def comparisons(default: str, rotation: str = "readout") -> list[tuple[str, str, str, str, str]]:
+def comparisons(default: str, rotation: str) -> list[tuple[str, str, str, str, str]]:
     """(figure suffix, title, side a, side b, what the ratio means) for the copies of :func:`variants`."""
     bf16, fp32 = ("base", "other") if default == "bf16-mixed" else ("other", "base")
     readout, six_d = ("base", "other_rotation") if rotation == "readout" else ("other_rotation", "base")
