@@ -83,7 +83,7 @@ def test_the_default_reads_out_and_the_paper_rules_keep_the_6d_output(tmp_path):
     default = compose_train([], output_dir=str(tmp_path))
     assert default.model.rotation == "readout"
     assert all(default.stage[s].module.rotation == "readout" for s in stages)
-    assert default.stage.prior.module.lambda_readout == default.loss.lambda_readout == 1.0
+    assert default.stage.prior.module.lambda_readout == default.loss.lambda_readout == 3.0
     for overrides in (["rules=paper"], ["+experiment=table2/stages"], ["rules=paper", "model=resnet50"]):
         cfg = compose_train(overrides, output_dir=str(tmp_path))
         assert cfg.model.rotation == "6d", overrides
