@@ -38,6 +38,15 @@ def test_default_config_resolves_paths_from_the_checkout(tmp_path):
     assert cfg.stage.prior.module.headline_protocol == "root_relative"
 
 
+def test_the_synthetic_default_crops_tighter_than_the_real_datasets(tmp_path):
+    """1.25 × the joints' box on the embedded default, in every stage's camera prior; the real datasets keep 2.2 ×."""
+    default = compose_train([], output_dir=str(tmp_path))
+    assert default.data.scale_factor == 1.25
+    assert all(default.stage[s].module.scale_factor == 1.25 for s in ("prior", "generator", "adversarial", "direct"))
+    for data in ("stb", "rhd", "mpii_nzsl"):
+        assert compose_train([f"data={data}"], output_dir=str(tmp_path)).data.scale_factor == 2.2, data
+
+
 @pytest.mark.parametrize(("budget", "epochs"), [("cpu_long", [30, 4, 4]), ("cpu_10_4_4", [10, 4, 4])])
 def test_cpu_budgets_change_only_the_stages_epochs(tmp_path, budget, epochs):
     default, other = (compose_train(o, output_dir=str(tmp_path)) for o in ([], [f"budget={budget}"]))
