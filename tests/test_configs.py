@@ -39,10 +39,10 @@ def test_default_config_resolves_paths_from_the_checkout(tmp_path):
 
 
 def test_the_synthetic_default_crops_tighter_than_the_real_datasets(tmp_path):
-    """1.25 × the joints' box on the embedded default, in every stage's camera prior; the real datasets keep 2.2 ×."""
+    """1.1 × the joints' box on the embedded default, in every stage's camera prior; the real datasets keep 2.2 ×."""
     default = compose_train([], output_dir=str(tmp_path))
-    assert default.data.scale_factor == 1.25
-    assert all(default.stage[s].module.scale_factor == 1.25 for s in ("prior", "generator", "adversarial", "direct"))
+    assert default.data.scale_factor == 1.1
+    assert all(default.stage[s].module.scale_factor == 1.1 for s in ("prior", "generator", "adversarial", "direct"))
     for data in ("stb", "rhd", "mpii_nzsl"):
         assert compose_train([f"data={data}"], output_dir=str(tmp_path)).data.scale_factor == 2.2, data
 

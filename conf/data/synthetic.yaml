@@ -19,10 +19,10 @@ reader_options:
   pitch_deg: [-30.0, 30.0]
   roll_deg: [-60.0, 60.0]
 num_samples: {train: 3000, val: 300, test: 300}
-# Crop side = 1.25 × the joints' bounding box (the real datasets keep Boukhayma et al.'s 2.2): at 64 px the hand then
+# Crop side = 1.1 × the joints' bounding box (the real datasets keep Boukhayma et al.'s 2.2): at 64 px the hand then
 # fills more of the crop. Stage I on the control labels, same budget, one seed, the 6D regressor: 40.01 mm at 2.2,
 # 36.51 at 1.6, 35.37 at 1.4 (mean-pose baseline 68.93 mm); with the read-out, three seeds: 1.25 × is 1.05 ± 0.36 mm
-# lower than 1.4 × (docs/benchmark.md).
-scale_factor: 1.25
+# lower than 1.4 ×, and 1.1 × is 0.78 ± 0.22 mm lower than 1.25 × (docs/benchmark.md).
+scale_factor: 1.1
 image_size: 64   # departure: the paper crops 224 px; 64 px crops fit a 2-core CPU budget
 protocol: root_relative
