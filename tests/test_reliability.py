@@ -99,3 +99,24 @@ def test_metrics_history_survives_a_kill_during_the_header_rewrite(tmp_path, mon
     if ours:
         rows = list(csv_module.DictReader(path.open(newline="")))
         assert [r["step"] for r in rows] == ["0", "1", "2", "2"] and rows[-1]["val/epe"] == "50.0"
+
+
+def test_a_refused_command_removes_only_a_run_folder_it_left_empty(tmp_path):
+    from omegaconf import OmegaConf
+
+    from handpose.train import _drop_unused_run_dir
+
+    def folder(name: str, files: dict[str, str]):
+        run_dir = tmp_path / name
+        (run_dir / ".hydra").mkdir(parents=True)
+        (run_dir / ".hydra" / "config.yaml").write_text("seed: 42\n")
+        for file, text in files.items():
+            (run_dir / file).write_text(text)
+        _drop_unused_run_dir(OmegaConf.create({"paths": {"output_dir": str(run_dir)}}))
+        return run_dir
+
+    assert not folder("refused", {"train.log": ""}).exists()  # what Hydra made for a refused command
+    assert folder("logged", {"train.log": "[INFO] stage prior epoch 1/14\n"}).is_dir()
+    kept = folder("run", {"train.log": "", "summary.json": "{}"})
+    assert (kept / "summary.json").is_file() and (kept / ".hydra" / "config.yaml").is_file()
+    _drop_unused_run_dir(OmegaConf.create({"paths": {"output_dir": str(tmp_path / "absent")}}))  # no folder: no error

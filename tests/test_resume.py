@@ -161,5 +161,11 @@ def test_resume_refuses_other_overrides_and_leaves_the_run(tmp_path, cache_dir, 
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "drop the other overrides ['seed=3']" in proc.stderr
     assert (reference / "summary.json").read_text() == before
-    proc = _train([f"resume={tmp_path / 'nothing'}"], cache_dir, tmp_path)
+    # a folder that is no run: refused, and the run folder Hydra made for the refused command is removed again
+    root = tmp_path / "root"
+    proc = subprocess.run([sys.executable, "-m", "handpose.train", f"resume={tmp_path / 'nothing'}"], capture_output=True,
+                          text=True, env={**_env(cache_dir), "HANDPOSE_ROOT": str(root)}, timeout=600, cwd=tmp_path,
+                          check=False)  # fmt: skip
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and "resume=" in proc.stderr
+    assert (root / "outputs" / "train" / "runs").is_dir(), "Hydra made a run folder for the command"
+    assert not list((root / "outputs" / "train" / "runs").iterdir()), "... and it is gone after the refusal"

@@ -561,6 +561,23 @@ def resume_config(cfg: DictConfig) -> DictConfig:
     return saved
 
 
+def _drop_unused_run_dir(cfg: DictConfig) -> None:
+    """A command refused before it ran: remove the run folder Hydra made for it, but only while it holds nothing but
+    Hydra's own files of this command (``.hydra/`` and an empty ``train.log``) — never a folder with a run in it."""
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        run_dir = Path(str(cfg.paths.output_dir))
+    except (OmegaConfBaseException, ValueError):  # no Hydra runtime (a composed config): nothing was made
+        return
+    log_file = run_dir / "train.log"
+    if (run_dir.is_dir() and {p.name for p in run_dir.iterdir()} <= {".hydra", "train.log"}
+            and (not log_file.exists() or log_file.stat().st_size == 0)):  # fmt: skip
+        import shutil
+
+        shutil.rmtree(run_dir, ignore_errors=True)
+
+
 def _user_error(error: BaseException) -> HandposeError | None:
     """The :class:`HandposeError` behind ``error`` (Hydra's ``instantiate`` and Lightning wrap what they call)."""
     seen: set[int] = set()
@@ -621,6 +638,7 @@ def main(cfg: DictConfig) -> float | None:
                 raise ConfigError("resume=RUN continues one run; it cannot be part of a multirun (-m)")
             cfg = resume_config(cfg)
         except ConfigError as e:  # a wrong resume command: the run itself is left as it is
+            _drop_unused_run_dir(cfg)
             if verbose:
                 raise
             print(f"error: {e}", file=sys.stderr)
