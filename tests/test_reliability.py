@@ -120,3 +120,7 @@ def test_a_refused_command_removes_only_a_run_folder_it_left_empty(tmp_path):
     kept = folder("run", {"train.log": "", "summary.json": "{}"})
     assert (kept / "summary.json").is_file() and (kept / ".hydra" / "config.yaml").is_file()
     _drop_unused_run_dir(OmegaConf.create({"paths": {"output_dir": str(tmp_path / "absent")}}))  # no folder: no error
+    named = tmp_path / "named"  # a run killed before it logged anything, named by resume=: the user's, kept
+    (named / ".hydra").mkdir(parents=True)
+    _drop_unused_run_dir(OmegaConf.create({"paths": {"output_dir": str(named)}, "resume": str(named)}))
+    assert named.is_dir()

@@ -563,12 +563,15 @@ def resume_config(cfg: DictConfig) -> DictConfig:
 
 def _drop_unused_run_dir(cfg: DictConfig) -> None:
     """A command refused before it ran: remove the run folder Hydra made for it, but only while it holds nothing but
-    Hydra's own files of this command (``.hydra/`` and an empty ``train.log``) — never a folder with a run in it."""
+    Hydra's own files of this command (``.hydra/`` and an empty ``train.log``) — never a folder with a run in it, and
+    never the folder ``resume=`` names."""
     from omegaconf.errors import OmegaConfBaseException
 
     try:
         run_dir = Path(str(cfg.paths.output_dir))
     except (OmegaConfBaseException, ValueError):  # no Hydra runtime (a composed config): nothing was made
+        return
+    if cfg.get("resume") and run_dir.resolve() == Path(str(cfg.resume)).expanduser().resolve():
         return
     log_file = run_dir / "train.log"
     if (run_dir.is_dir() and {p.name for p in run_dir.iterdir()} <= {".hydra", "train.log"}
