@@ -31,9 +31,9 @@ def _env(cache_dir: str) -> dict[str, str]:
     return {**os.environ, "HANDPOSE_CACHE": cache_dir, "WANDB_MODE": "disabled"}
 
 
-def _train(args: list[str], cache_dir: str, cwd: Path) -> subprocess.CompletedProcess:
+def _train(args: list[str], cache_dir: str, cwd: Path, **env: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "handpose.train", *args], capture_output=True, text=True,
-                          env=_env(cache_dir), timeout=600, cwd=cwd)  # fmt: skip
+                          env={**_env(cache_dir), **env}, timeout=600, cwd=cwd)  # fmt: skip
 
 
 def _summary(run: Path) -> dict:
@@ -163,9 +163,7 @@ def test_resume_refuses_other_overrides_and_leaves_the_run(tmp_path, cache_dir, 
     assert (reference / "summary.json").read_text() == before
     # a folder that is no run: refused, and the run folder Hydra made for the refused command is removed again
     root = tmp_path / "root"
-    proc = subprocess.run([sys.executable, "-m", "handpose.train", f"resume={tmp_path / 'nothing'}"], capture_output=True,
-                          text=True, env={**_env(cache_dir), "HANDPOSE_ROOT": str(root)}, timeout=600, cwd=tmp_path,
-                          check=False)  # fmt: skip
+    proc = _train([f"resume={tmp_path / 'nothing'}"], cache_dir, tmp_path, HANDPOSE_ROOT=str(root))
     assert proc.returncode == 2 and "Traceback" not in proc.stderr and "resume=" in proc.stderr
     assert (root / "outputs" / "train" / "runs").is_dir(), "Hydra made a run folder for the command"
     assert not list((root / "outputs" / "train" / "runs").iterdir()), "... and it is gone after the refusal"
