@@ -69,3 +69,34 @@ def test_mismatched_lengths_are_named(hands):
     annotated, control, joints, vertices, betas, convention = hands
     with pytest.raises(ValueError, match="7 hands for 8 control"):
         oracle_epes(joints[:7], vertices[:7], betas[:7], control, annotated, convention)
+
+
+def test_the_prior_runs_in_the_precision_the_stage_was_tested_in(hands):
+    """The oracle applies the convention to the hands the stage's test measured: under ``bf16-mixed`` (the default
+    where bf16 is native) the prior runs under bf16 autocast, as Lightning's test loop runs it, and its hands are
+    not the fp32 ones (with fp32 hands, a bf16 smoke run's oracle missed its own prior's test EPE by 0.16 mm)."""
+    import torch
+
+    from handpose.data.datamodule import HandDataset
+    from handpose.data.sample import SampleBuilder
+    from handpose.oracle import autocast_of, prior_outputs
+    from handpose.stages import PriorStage
+
+    _, control, *_ = hands
+    torch.manual_seed(0)
+    module = PriorStage(image_size=64, channels_last=False)
+    dataset = HandDataset(control, SampleBuilder(image_size=64), False)
+    module.train()
+    fp32, bf16 = (prior_outputs(module, dataset, batch_size=5, precision=p) for p in ("32-true", "bf16-mixed"))
+    assert module.training  # the module's mode is restored
+    batch = torch.utils.data.default_collate(dataset.samples(list(range(len(dataset))), [None] * len(dataset)))
+    module.eval()
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        expected = module.prior(module._image({"image": batch["image"]})).joints3d.float()
+    torch.testing.assert_close(bf16["joints3d"], expected, rtol=0, atol=1e-4)
+    assert (bf16["joints3d"] - fp32["joints3d"]).abs().max() > 1e-3  # bf16 hands are not the fp32 ones
+    assert fp32["joints3d"].dtype == bf16["joints3d"].dtype == torch.float32
+    with autocast_of("32-true", "cpu"):
+        assert not torch.is_autocast_enabled("cpu")
+    with autocast_of("bf16-mixed", "cpu"):
+        assert torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16

@@ -53,12 +53,16 @@ def _synthetic_options(datamodule: Any) -> dict[str, Any] | None:
 
 
 @torch.no_grad()
-def convention_oracle(module: Any, datamodule: Any, batch_size: int = 100) -> dict[str, float] | None:
+def convention_oracle(
+    module: Any, datamodule: Any, batch_size: int = 100, precision: str = "32-true"
+) -> dict[str, float] | None:
     """The oracle's test EPE for a stage-I ``module`` trained on the synthetic control labels, else None.
 
     Returns :func:`oracle_epes` of the prior's hands on the test split, or None where the run is not on the
     synthetic control labels, or where the prior's hand model is not the embedded one on whose skin the
-    convention's knuckle vertices are chosen.
+    convention's knuckle vertices are chosen. ``precision`` (a Lightning precision) is the one the stage was tested
+    in: the prior's hands are computed under the same autocast, so that they are the hands the test measured
+    (under ``bf16-mixed`` they differ from fp32 ones by a few tenths of a millimetre).
     """
     from handpose.data.datamodule import HandDataset
 
@@ -74,16 +78,24 @@ def convention_oracle(module: Any, datamodule: Any, batch_size: int = 100) -> di
     where = f"the data.test_split key set to {hp.test_split!r}"
     control = datamodule._read(hp.name, hp.root, hp.test_split, options, where)
     annotated = datamodule._read(hp.name, hp.root, hp.test_split, {**options, "labels": "annotated"}, where)
-    out = {k: v.double().numpy() for k, v in prior_outputs(module, HandDataset(control, datamodule._builder(False), False),
-                                                              batch_size).items()}  # fmt: skip
+    dataset = HandDataset(control, datamodule._builder(False), False)
+    out = {k: v.double().numpy() for k, v in prior_outputs(module, dataset, batch_size, precision).items()}
     return oracle_epes(out["joints3d"], out["vertices"], out["betas"], control, annotated, convention_of(options))
 
 
+def autocast_of(precision: str, device_type: str) -> Any:
+    """The ``torch.autocast`` context a Lightning ``precision`` runs a forward pass in (``bf16-*``: bfloat16,
+    ``16-*``: float16, anything else: none)."""
+    p = str(precision)
+    dtype = torch.bfloat16 if p.startswith("bf16") else torch.float16 if p.startswith("16") else None
+    return torch.autocast(device_type=device_type, dtype=dtype or torch.float32, enabled=dtype is not None)
+
+
 @torch.no_grad()
-def prior_outputs(module: Any, dataset: Any, batch_size: int = 100) -> dict[str, torch.Tensor]:
+def prior_outputs(module: Any, dataset: Any, batch_size: int = 100, precision: str = "32-true") -> dict[str, torch.Tensor]:
     """A stage module's prior on every un-augmented sample of ``dataset`` (a ``HandDataset``), in eval mode (the
-    module's mode is restored): ``features`` (B, F), ``joints3d`` (B, 21, 3), ``vertices`` (B, V, 3) and ``betas``
-    (B, 10), float32 tensors on the CPU."""
+    module's mode is restored) and under the autocast of ``precision`` (:func:`autocast_of`): ``features`` (B, F),
+    ``joints3d`` (B, 21, 3), ``vertices`` (B, V, 3) and ``betas`` (B, 10), float32 tensors on the CPU."""
     keys = ("features", "joints3d", "vertices", "betas")
     outputs: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
     was_training = module.training
@@ -92,7 +104,8 @@ def prior_outputs(module: Any, dataset: Any, batch_size: int = 100) -> dict[str,
         for start in range(0, len(dataset), batch_size):
             indices = list(range(start, min(start + batch_size, len(dataset))))
             batch = torch.utils.data.default_collate(dataset.samples(indices, [None] * len(indices)))
-            prior = module.prior(module._image({"image": batch["image"].to(module.device)}))
+            with autocast_of(precision, module.device.type):
+                prior = module.prior(module._image({"image": batch["image"].to(module.device)}))
             for k in keys:
                 outputs[k].append(getattr(prior, k).float().cpu())
     finally:
@@ -201,7 +214,9 @@ def main(argv: list[str] | None = None) -> int:
             checkpoint = run / "prior" / "checkpoints" / checkpoint.name
         module = instantiate(cfg.stage.prior.module, _convert_="all")
         module.load_weights_from(str(checkpoint))
-        result = convention_oracle(module, instantiate(cfg.data, _convert_="all"))
+        # the precision the run's stage I is tested in on this machine (handpose.utils.hardware resolves it)
+        precision = str(OmegaConf.merge(cfg.trainer, cfg.stage.prior.get("trainer") or {}).precision)
+        result = convention_oracle(module, instantiate(cfg.data, _convert_="all"), precision=precision)
         if result is None:
             print(f"{run}: no oracle (the prior's hand model is not the embedded one)")
             status = 2

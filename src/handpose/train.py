@@ -204,13 +204,13 @@ def _train_stage(cfg: DictConfig, name: str, datamodule: Any, init_from: str | N
     if fit_done.get("minutes_before_resume"):
         row["minutes_before_resume"] = fit_done["minutes_before_resume"]
     if cfg.test:
-        _test_trainer(cfg, name, stage_dir).test(module, datamodule=datamodule, ckpt_path=chosen or None,
-                                                 weights_only=True, verbose=verbose)  # fmt: skip
+        tester = _test_trainer(cfg, name, stage_dir)
+        tester.test(module, datamodule=datamodule, ckpt_path=chosen or None, weights_only=True, verbose=verbose)
         results = module.test_results
         atomic_write_json(stage_dir / "test_results.json", results)
         row.update(_test_row(results, module.headline))
         if name == "prior":  # on the synthetic control labels: what an exact correction of the convention reaches
-            row.update(convention_oracle(module, datamodule) or {})
+            row.update(convention_oracle(module, datamodule, precision=str(tester.precision)) or {})
     _write_eval_config(cfg, module, stage_dir, chosen)
     # Wall minutes of the stage from its start, interruptions left out: the fit's (the part before a resume from
     # the checkpoint's Timer state) plus its test and evaluation config in this process.
