@@ -62,7 +62,8 @@ def convention_oracle(
     synthetic control labels, or where the prior's hand model is not the embedded one on whose skin the
     convention's knuckle vertices are chosen. ``precision`` (a Lightning precision) is the one the stage was tested
     in: the prior's hands are computed under the same autocast, so that they are the hands the test measured
-    (under ``bf16-mixed`` they differ from fp32 ones by a few tenths of a millimetre).
+    (under ``bf16-mixed`` they differ from fp32 ones: by 0.16 mm of EPE for an untrained smoke-size prior, by
+    4e-4 mm for the trained default's).
     """
     from handpose.data.datamodule import HandDataset
 
