@@ -48,3 +48,15 @@ def assert_same_samples(got: list[dict], want: list[dict]) -> None:
         for key, value in a.items():
             same = torch.equal(value, b[key]) if isinstance(value, torch.Tensor) else value == b[key]
             assert same, f"sample {k}: {key}"
+
+
+def load_benchmark(name: str):
+    """The script ``benchmarks/<name>.py`` imported as a module (the scripts are not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

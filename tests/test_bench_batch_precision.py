@@ -3,20 +3,15 @@ batches, and the JSON holds what the table is computed from (no timing assertion
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from tests.helpers import load_benchmark
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("bench_batch_precision", REPO / "benchmarks" / "bench_batch_precision.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_batch_precision")
 
 
 def test_both_precisions_at_every_batch_size(tmp_path, cache_dir, monkeypatch, capsys):

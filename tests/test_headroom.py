@@ -3,24 +3,17 @@ the run's own stage-I test EPE."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import pytest
 from omegaconf import OmegaConf
 
-from tests.helpers import compose_train
-
-REPO = Path(__file__).resolve().parents[1]
+from tests.helpers import compose_train, load_benchmark
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("deformation_headroom", REPO / "benchmarks" / "deformation_headroom.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("deformation_headroom")
 
 
 def test_headroom_rows_on_a_smoke_run(tmp_path, cache_dir):
