@@ -55,7 +55,7 @@ def _blocks(args: argparse.Namespace, overrides: list[str], cache_dir: str | Non
                 ms = statistics.median(ts)
                 results[f"{p}@{bs}"] = {"batch": bs, "precision": p, "ms_per_step": ms, "img_per_s": bs * 1e3 / ms,
                                         "blocks_ms": ts}  # fmt: skip
-            print(f"batch {bs}: " + ", ".join(f"{p} {statistics.median(t):.1f} ms" for p, t in times.items()), flush=True)
+            print(f"batch {bs}: " + ", ".join(f"{p} {results[f'{p}@{bs}']['ms_per_step']:.1f} ms" for p in times), flush=True)
     return results
 
 

@@ -79,8 +79,9 @@ def test_the_prior_runs_in_the_precision_the_stage_was_tested_in(hands):
 
     from handpose.data.datamodule import HandDataset
     from handpose.data.sample import SampleBuilder
-    from handpose.oracle import autocast_of, prior_outputs
+    from handpose.oracle import prior_outputs
     from handpose.stages import PriorStage
+    from handpose.utils.hardware import autocast_for
 
     _, control, *_ = hands
     torch.manual_seed(0)
@@ -96,7 +97,7 @@ def test_the_prior_runs_in_the_precision_the_stage_was_tested_in(hands):
     torch.testing.assert_close(bf16["joints3d"], expected, rtol=0, atol=1e-4)
     assert (bf16["joints3d"] - fp32["joints3d"]).abs().max() > 1e-3  # bf16 hands are not the fp32 ones
     assert fp32["joints3d"].dtype == bf16["joints3d"].dtype == torch.float32
-    with autocast_of("32-true", "cpu"):
+    with autocast_for("32-true", "cpu"):
         assert not torch.is_autocast_enabled("cpu")
-    with autocast_of("bf16-mixed", "cpu"):
+    with autocast_for("bf16-mixed", "cpu"):
         assert torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16

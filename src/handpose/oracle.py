@@ -29,6 +29,7 @@ import torch
 from handpose.data.annotation import AnnotationConvention, annotate
 from handpose.data.synthetic import SyntheticConfig
 from handpose.hand.skeleton import ROOT
+from handpose.utils.hardware import autocast_for
 
 log = logging.getLogger(__name__)
 
@@ -84,18 +85,11 @@ def convention_oracle(
     return oracle_epes(out["joints3d"], out["vertices"], out["betas"], control, annotated, convention_of(options))
 
 
-def autocast_of(precision: str, device_type: str) -> Any:
-    """The ``torch.autocast`` context a Lightning ``precision`` runs a forward pass in (``bf16-*``: bfloat16,
-    ``16-*``: float16, anything else: none)."""
-    p = str(precision)
-    dtype = torch.bfloat16 if p.startswith("bf16") else torch.float16 if p.startswith("16") else None
-    return torch.autocast(device_type=device_type, dtype=dtype or torch.float32, enabled=dtype is not None)
-
-
 @torch.no_grad()
 def prior_outputs(module: Any, dataset: Any, batch_size: int = 100, precision: str = "32-true") -> dict[str, torch.Tensor]:
     """A stage module's prior on every un-augmented sample of ``dataset`` (a ``HandDataset``), in eval mode (the
-    module's mode is restored) and under the autocast of ``precision`` (:func:`autocast_of`): ``features`` (B, F),
+    module's mode is restored) and under the autocast of ``precision``
+    (:func:`handpose.utils.hardware.autocast_for`): ``features`` (B, F),
     ``joints3d`` (B, 21, 3), ``vertices`` (B, V, 3) and ``betas`` (B, 10), float32 tensors on the CPU."""
     keys = ("features", "joints3d", "vertices", "betas")
     outputs: dict[str, list[torch.Tensor]] = {k: [] for k in keys}
@@ -105,7 +99,7 @@ def prior_outputs(module: Any, dataset: Any, batch_size: int = 100, precision: s
         for start in range(0, len(dataset), batch_size):
             indices = list(range(start, min(start + batch_size, len(dataset))))
             batch = torch.utils.data.default_collate(dataset.samples(indices, [None] * len(indices)))
-            with autocast_of(precision, module.device.type):
+            with autocast_for(precision, module.device.type):
                 prior = module.prior(module._image({"image": batch["image"].to(module.device)}))
             for k in keys:
                 outputs[k].append(getattr(prior, k).float().cpu())
@@ -173,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     from omegaconf import OmegaConf
 
     from handpose.runs import read_summary, write_summary
+    from handpose.train import _stage_trainer_cfg
     from handpose.utils.config import register_resolvers
 
     parser = argparse.ArgumentParser(prog="python -m handpose.oracle", description=main.__doc__.split("\n\n")[0])
@@ -216,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
         module = instantiate(cfg.stage.prior.module, _convert_="all")
         module.load_weights_from(str(checkpoint))
         # the precision the run's stage I is tested in on this machine (handpose.utils.hardware resolves it)
-        precision = str(OmegaConf.merge(cfg.trainer, cfg.stage.prior.get("trainer") or {}).precision)
+        precision = str(_stage_trainer_cfg(cfg, "prior").precision)
         result = convention_oracle(module, instantiate(cfg.data, _convert_="all"), precision=precision)
         if result is None:
             print(f"{run}: no oracle (the prior's hand model is not the embedded one)")

@@ -136,12 +136,12 @@ quiet = _quiet
 
 
 def autocast_dtype(precision: str) -> torch.dtype | None:
-    """The autocast dtype of a Lightning precision setting (None: full fp32)."""
-    p = str(precision)
-    if p.startswith("bf16"):
-        return torch.bfloat16
-    if p in ("32", "32-true", "64", "64-true"):
-        return None
+    """The autocast dtype of a Lightning precision setting (None: full fp32), one the plain loop can run."""
+    from handpose.utils.hardware import autocast_dtype as dtype_of
+
+    dtype = dtype_of(precision)
+    if dtype is torch.bfloat16 or (dtype is None and str(precision) in ("32", "32-true", "64", "64-true")):
+        return dtype
     raise ValueError(f"handpose.bench: precision {precision!r} has no plain-loop equivalent here (bf16-mixed, 32-true)")
 
 
@@ -167,7 +167,8 @@ class PlainLoop:
 
         self.module = module.to(device)
         self.device = torch.device(device)
-        self.dtype = autocast_dtype(precision)
+        self.dtype = autocast_dtype(precision)  # (raises for a precision the plain loop does not run)
+        self.precision = precision
         self.adversarial = isinstance(module, AdversarialStage)
         module.precision_without_trainer = precision  # the optimisers the run would build (handpose.stages.base.adam)
         gen = module._generator_optimizer()
@@ -178,9 +179,9 @@ class PlainLoop:
             self.optimizers = (gen,)
 
     def autocast(self) -> Any:
-        return torch.autocast(
-            device_type=self.device.type, dtype=self.dtype or torch.float32, enabled=self.dtype is not None
-        )
+        from handpose.utils.hardware import autocast_for
+
+        return autocast_for(self.precision, self.device.type)
 
     def step(self, batch: dict[str, Any], batch_idx: int = 0) -> None:
         batch = to_device(batch, self.device)

@@ -28,6 +28,7 @@ end_to_end.prior data.num_workers=W``, 2-vCPU AMD EPYC, fp32), at 0.919x the pla
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import torch
 
@@ -43,6 +44,20 @@ def cpu_has_native_bf16() -> bool:
     if checks:
         return any(bool(c()) for c in checks)
     return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())  # older torch: oneDNN's own check
+
+
+def autocast_dtype(precision: str) -> torch.dtype | None:
+    """The ``torch.autocast`` dtype of a Lightning ``precision`` (``bf16-*``: bfloat16, ``16-*``: float16; None for
+    anything else: full precision)."""
+    p = str(precision)
+    return torch.bfloat16 if p.startswith("bf16") else torch.float16 if p.startswith("16") else None
+
+
+def autocast_for(precision: str, device_type: str) -> Any:
+    """The ``torch.autocast`` context that a forward pass runs in under the Lightning ``precision`` (disabled where
+    :func:`autocast_dtype` is None)."""
+    dtype = autocast_dtype(precision)
+    return torch.autocast(device_type=device_type, dtype=dtype or torch.float32, enabled=dtype is not None)
 
 
 def gpu_has_native_bf16() -> bool:
