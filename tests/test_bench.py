@@ -32,6 +32,8 @@ FIGURE_KEYS = {
     "settings",
     "notes",
     "skipped",
+    "repeat_ratios",
+    "target_within_spread",
 }
 
 
@@ -71,6 +73,9 @@ def test_every_figure_is_a_ratio_with_its_command(quick_run):
         assert isinstance(fig["repeats"], int) and fig["repeats"] >= 1
         if "samples" in fig["a"]:
             assert len(fig["a"]["samples"]) == fig["repeats"]
+        r = fig["repeat_ratios"]
+        if len(fig["a"].get("samples", [])) == len(fig["b"].get("samples", [])) > 0:
+            assert r is not None and r["q1"] <= r["median"] <= r["q3"] and r["n"] == len(fig["a"]["samples"])
 
 
 def test_the_command_selects_the_unit_that_made_the_figure(quick_run):
@@ -126,6 +131,63 @@ def test_only_rejects_unknown_names_and_matches_prefixes():
     with pytest.raises(ValueError, match="matches no benchmark"):
         select_units(UNITS, "framework,nonsense")
     assert main(["--only", "nonsense"]) == 2
+
+
+def test_the_three_sizes_pick_their_value_and_name_their_flag_in_the_command():
+    from handpose.bench.core import Context
+
+    for size, flag in (("quick", "--quick"), ("standard", None), ("full", "--full")):
+        ctx = Context(size=size, extra_overrides=["seed=1"])
+        assert ctx.pick("q", "s", "f") == size[0]
+        assert ctx.quick == (size == "quick")
+        command = ctx.command("framework.prior")
+        assert command.endswith("--only framework.prior" + (f" {flag}" if flag else "") + " seed=1")
+    with pytest.raises(ValueError, match="benchmark size 'huge'"):
+        Context(size="huge")
+    with pytest.raises(SystemExit) as exit_:  # argparse: the two flags exclude each other
+        main(["--quick", "--full", "--list"])
+    assert exit_.value.code == 2
+
+
+def test_a_result_keeps_its_size_and_an_old_one_reads_as_full(tmp_path):
+    from handpose.bench.__main__ import _merge
+    from handpose.bench.core import run_size
+
+    assert run_size({"quick": True}) == "quick" and run_size({"quick": False}) == "full"
+    assert run_size({"quick": False, "size": "standard"}) == "standard"
+    full = {"quick": False, "overrides": [], "units": {"limit": {}}, "figures": [{"id": "limit.x"}]}
+    standard = {**full, "size": "standard", "figures": [{"id": "limit.y"}]}
+    # a standard-size rerun never replaces figures of a full run in place: the page shows one size
+    assert _merge(full, standard, ["limit"]) is standard
+    assert "Standard-size numbers" in report.banner(standard)
+    assert "Standard-size numbers" not in report.banner({**full, "machine": {}})
+
+
+def test_repeat_ratios_pair_the_sides_by_repeat():
+    from handpose.bench.core import Context, figure, side
+
+    a = side("a", 4.0, "ms", [2.0, 4.0, 6.0, 9.0])
+    b = side("b", 2.0, "ms", [1.0, 2.0, 2.0, 3.0])
+    fig = figure(Context(), "framework.prior", "t", a, b, 4, "a / b", target=("<=", 2.5))
+    # per repeat 2, 2, 3, 3: quartiles (inclusive) 2 and 3, median 2.5; the ratio itself stays median(a) / median(b)
+    assert fig["repeat_ratios"] == {"median": 2.5, "q1": 2.0, "q3": 3.0, "n": 4}
+    assert fig["ratio"] == pytest.approx(2.0) and fig["meets_target"] is True
+    assert fig["target_within_spread"] is True
+    assert "undecided" in report._target(fig)
+    tight = figure(Context(), "framework.prior", "t", a, b, 4, "a / b", target=("<=", 3.5))
+    assert tight["target_within_spread"] is False and "undecided" not in report._target(tight)
+    unpaired = figure(Context(), "framework.prior", "t", a, side("b", 2.0, "ms", [1.0, 2.0]), 4, "a / b")
+    assert unpaired["repeat_ratios"] is None and unpaired["target_within_spread"] is None
+
+
+def test_compile_is_measured_only_at_the_full_size():
+    from handpose.bench.core import Context
+    from handpose.bench.precision import compile_skipped
+
+    assert compile_skipped(Context(size="full")) is None
+    for size in ("quick", "standard"):
+        note = compile_skipped(Context(size=size))
+        assert note.startswith("skipped ") and "--full measures it" in note
 
 
 @pytest.mark.parametrize("configured", ["readout", "6d"])

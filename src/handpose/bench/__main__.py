@@ -1,7 +1,8 @@
 """``python -m handpose.bench``: run the benchmarks, write ``performance.json`` and ``performance.md``.
 
-    python -m handpose.bench                         # everything (CPU), into outputs/bench/<time>/
-    python -m handpose.bench --docs                  # ... and rewrite docs/performance.{json,md}
+    python -m handpose.bench                         # everything (CPU) in a few minutes, into outputs/bench/<time>/
+    python -m handpose.bench --full                  # the full repeats and 200-step trainings (15-30 min)
+    python -m handpose.bench --docs                  # the full size (--full), into docs/performance.{json,md}
     python -m handpose.bench --only framework,limit  # a subset: groups, units or figure-id prefixes
     python -m handpose.bench --quick                 # a few iterations of everything (smoke numbers)
     python -m handpose.bench --gpu                   # the paper configuration on one GPU (performance_gpu.json)
@@ -31,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from handpose.bench import UNITS, select_units
-from handpose.bench.core import SCHEMA_VERSION, Context, skipped
+from handpose.bench.core import SCHEMA_VERSION, Context, run_size, skipped
 
 #: ``--quick`` on the CPU: the smoke experiment (48 training images of 64 px, one stage epoch) with batch 4.
 QUICK_OVERRIDES = ["+experiment=smoke", "data.batch_size=4"]
@@ -46,9 +47,19 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("overrides", nargs="*", help="Hydra overrides of conf/train.yaml for every unit (KEY=VALUE)")
     p.add_argument("--only", default=None, help="comma-separated groups, units or figure ids (see --list)")
-    p.add_argument("--quick", action="store_true", help="a few iterations of every benchmark (smoke numbers)")
+    size = p.add_mutually_exclusive_group()
+    size.add_argument("--quick", action="store_true", help="a few iterations of every benchmark (smoke numbers)")
+    size.add_argument(
+        "--full",
+        action="store_true",
+        help="the full repeats and 200-step precision trainings (the documented figures; about 15-30 min on 2 cores)",
+    )
     p.add_argument("--out", type=Path, default=None, help="output folder (default outputs/bench/<time>)")
-    p.add_argument("--docs", action="store_true", help="also write docs/performance.json and docs/performance.md")
+    p.add_argument(
+        "--docs",
+        action="store_true",
+        help="also write docs/performance.json and docs/performance.md (at the full size unless --quick)",
+    )
     p.add_argument("--gpu", action="store_true", help="the GPU mode: the paper configuration on one GPU")
     p.add_argument(
         "--device",
@@ -57,7 +68,9 @@ def _parser() -> argparse.ArgumentParser:
         help="--gpu only: cpu runs the GPU mode's code on the CPU (a check where there is no GPU)",
     )
     p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's own)")
-    p.add_argument("--steps", type=int, default=None, help="training steps of the precision group (default 200)")
+    p.add_argument(
+        "--steps", type=int, default=None, help="training steps of the precision group (default 40, --full 200)"
+    )
     p.add_argument(
         "--cache-dir", default=None, help="synthetic render cache (default: paths.cache_dir, HANDPOSE_CACHE)"
     )
@@ -105,6 +118,13 @@ def machine_info() -> dict[str, Any]:
     return info
 
 
+def _size(args: argparse.Namespace) -> str:
+    """The run's size; ``--docs`` measures at the full size unless ``--quick`` says otherwise, so that the documented
+    figures are always full-size ones and a partial ``--docs`` run merges into them (a run of another size would
+    replace them)."""
+    return "quick" if args.quick else "full" if args.full or args.docs else "standard"
+
+
 def _load(path: Path) -> dict[str, Any] | None:
     try:
         return json.loads(path.read_text())
@@ -115,7 +135,7 @@ def _load(path: Path) -> dict[str, Any] | None:
 def _merge(old: dict[str, Any] | None, new: dict[str, Any], ran: list[str]) -> dict[str, Any]:
     """``new``'s figures replace those of the units that ran in ``old`` (a partial ``--docs`` run), when both runs are
     of the same mode and configuration (the page then lists the rerun under the first run); otherwise ``new``."""
-    if not old or old.get("quick") != new.get("quick") or old.get("overrides") != new.get("overrides"):
+    if not old or run_size(old) != run_size(new) or old.get("overrides") != new.get("overrides"):
         return new
     order = [u.id for u in UNITS]
 
@@ -150,6 +170,8 @@ def _one_line(fig: dict[str, Any]) -> str:
     if fig.get("target"):
         t = fig["target"]
         target = f"  target {t['op']} {t['value']}: {'met' if fig['meets_target'] else 'NOT met'}"
+        if fig.get("target_within_spread"):
+            target += " (within the repeats' spread)"
     return (
         f"  {fig['id']:<44} {fig['ratio']:>8.3f}x   {a['value']:.4g} {a['unit']} vs {b['value']:.4g} {b['unit']}"
         f"{target}"
@@ -230,7 +252,7 @@ def _run(args: argparse.Namespace, units: list[Any], docs: Path) -> int:
     out.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="handpose-bench-"))
     ctx = Context(
-        quick=args.quick,
+        size=_size(args),
         overrides=base,
         extra_overrides=list(args.overrides),
         cache_dir=args.cache_dir or os.environ.get("HANDPOSE_CACHE"),
@@ -243,6 +265,7 @@ def _run(args: argparse.Namespace, units: list[Any], docs: Path) -> int:
         "schema": SCHEMA_VERSION,
         "command": command,
         "quick": args.quick,
+        "size": _size(args),
         "gpu": args.gpu,
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),
         "overrides": [*base, *args.overrides],
@@ -253,7 +276,7 @@ def _run(args: argparse.Namespace, units: list[Any], docs: Path) -> int:
         "figures": [],
     }
     started = time.perf_counter()
-    print(f"handpose.bench: {len(units)} unit(s){' (quick)' if args.quick else ''}, output {out}", flush=True)
+    print(f"handpose.bench: {len(units)} unit(s), {_size(args)} size, output {out}", flush=True)
     try:
         for i, unit in enumerate(units, 1):
             t0 = time.perf_counter()

@@ -19,8 +19,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-#: Version of the JSON layout (``performance.json``); bump when a field changes meaning.
-SCHEMA_VERSION = 1
+#: Version of the JSON layout (``performance.json``); bump when a field changes meaning. 2: the run's ``size``
+#: (``quick``, ``standard`` or ``full``) beside ``quick``; a version-1 run without ``--quick`` measured what
+#: ``--full`` measures now.
+SCHEMA_VERSION = 2
+
+#: The sizes of a run (:attr:`Context.size`), smallest first.
+SIZES = ("quick", "standard", "full")
 
 
 @dataclass
@@ -28,7 +33,10 @@ class Context:
     """Settings of one ``python -m handpose.bench`` run, handed to every unit.
 
     Attributes:
-        quick: smoke sizes (a few iterations per benchmark) instead of the benchmark's.
+        size: how much each benchmark measures — ``"quick"`` (a few iterations: a smoke run, not numbers),
+            ``"standard"`` (the default: every figure in a few minutes on a 2-core CPU, fewer repeats and a shorter
+            training for the precision group's EPE) or ``"full"`` (``--full``: the repeats and the 200-step
+            trainings the figures of ``docs/performance.md`` are measured with). :meth:`pick` chooses by it.
         overrides: Hydra overrides of ``conf/train.yaml`` for "the default run's configuration" (``--quick`` adds
             ``+experiment=smoke`` and a small batch); extra ones from the command line come last.
         cache_dir: the synthetic-render cache (``paths.cache_dir``); None keeps the config's (``.cache``).
@@ -38,7 +46,7 @@ class Context:
         steps: overrides the training steps of the precision group (``--steps``).
     """
 
-    quick: bool = False
+    size: str = "standard"
     overrides: list[str] = field(default_factory=list)
     extra_overrides: list[str] = field(default_factory=list)
     cache_dir: str | None = None
@@ -48,9 +56,18 @@ class Context:
     #: Things built once and shared between units (composed configs, data batches), keyed by the unit that needs them.
     memo: dict[str, Any] = field(default_factory=dict)
 
-    def pick(self, quick: Any, full: Any) -> Any:
-        """``quick`` under ``--quick``, else ``full``."""
-        return quick if self.quick else full
+    def __post_init__(self) -> None:
+        if self.size not in SIZES:
+            raise ValueError(f"benchmark size {self.size!r}: expected one of {', '.join(SIZES)}")
+
+    @property
+    def quick(self) -> bool:
+        return self.size == "quick"
+
+    def pick(self, quick: Any, standard: Any, full: Any) -> Any:
+        """The value for this run's :attr:`size`: ``quick`` under ``--quick``, ``full`` under ``--full``, else
+        ``standard``."""
+        return {"quick": quick, "standard": standard, "full": full}[self.size]
 
     def command(self, unit_id: str, gpu: bool = False) -> str:
         """The command line that measures ``unit_id`` again (with this run's mode and extra overrides)."""
@@ -58,7 +75,7 @@ class Context:
             "python -m handpose.bench",
             "--gpu" if gpu else "",
             f"--only {unit_id}",
-            "--quick" if self.quick else "",
+            "" if self.size == "standard" else f"--{self.size}",
         ]
         parts += [_quote(o) for o in self.extra_overrides]
         return " ".join(p for p in parts if p)
@@ -70,6 +87,12 @@ class Context:
         if key not in self.memo:
             self.memo[key] = build()
         return self.memo[key]
+
+
+def run_size(result: dict[str, Any]) -> str:
+    """The size a result JSON was measured at (one of :data:`SIZES`); a schema-1 JSON, written before the standard
+    size existed, measured the full one unless it was quick."""
+    return result.get("size") or ("quick" if result.get("quick") else "full")
 
 
 def _quote(text: str) -> str:
@@ -129,8 +152,8 @@ def iqr(values: list[float]) -> float:
     """Interquartile range (0 with fewer than 2 values)."""
     if len(values) < 2:
         return 0.0
-    q = statistics.quantiles(values, n=4, method="inclusive")
-    return q[2] - q[0]
+    q1, q3 = _quartiles(values)
+    return q3 - q1
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -184,6 +207,7 @@ def figure(
     meets = None
     if target is not None and ratio is not None:
         meets = ratio <= target[1] if target[0] == "<=" else ratio >= target[1]
+    spread = repeat_ratios(a, b)
     return {
         "id": fig_id,
         "group": fig_id.split(".")[0],
@@ -193,6 +217,10 @@ def figure(
         "better": better,
         "target": None if target is None else {"op": target[0], "value": target[1]},
         "meets_target": meets,
+        "repeat_ratios": spread,
+        "target_within_spread": (
+            None if spread is None or target is None else bool(spread["q1"] <= target[1] <= spread["q3"])
+        ),
         "a": a,
         "b": b,
         "repeats": int(repeats),
@@ -202,6 +230,27 @@ def figure(
         "notes": list(notes or []),
         "skipped": None,
     }
+
+
+def repeat_ratios(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any] | None:
+    """The spread of a figure's ratio over its repeats: ``a``'s and ``b``'s i-th samples were measured next to each
+    other (interleaved repeats, or lockstep training steps on the same batch), so their ratio is one repeat's own
+    estimate of the figure, free of the load drifting between repeats. Returns the median and the quartiles of those
+    per-repeat ratios (``n`` of them), or None where the sides have no samples of the same length to pair."""
+    sa, sb = a.get("samples"), b.get("samples")
+    if not sa or not sb or len(sa) != len(sb):
+        return None
+    per = [x / y for x, y in zip(sa, sb) if isinstance(x, (int, float)) and isinstance(y, (int, float)) and y]
+    per = [r for r in per if math.isfinite(r)]
+    if not per:
+        return None
+    q1, q3 = (per[0], per[0]) if len(per) < 2 else _quartiles(per)
+    return {"median": _num(statistics.median(per)), "q1": _num(q1), "q3": _num(q3), "n": len(per)}
+
+
+def _quartiles(values: list[float]) -> tuple[float, float]:
+    q = statistics.quantiles(values, n=4, method="inclusive")
+    return q[0], q[2]
 
 
 def skipped(
@@ -223,6 +272,8 @@ def skipped(
         "better": "none",
         "target": None,
         "meets_target": None,
+        "repeat_ratios": None,
+        "target_within_spread": None,
         "a": None,
         "b": None,
         "repeats": 0,

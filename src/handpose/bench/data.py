@@ -122,8 +122,8 @@ def run_pipeline(ctx: Context) -> list[dict[str, Any]]:
     cfg = common.ctx_config(ctx)
     dm = ctx.cached(f"dm:{id(cfg)}", lambda: common.datamodule(cfg))
     records = dm.datasets["train"].records
-    n = min(len(records), ctx.pick(8, 64))
-    repeats, warmup = ctx.pick(2, 7), ctx.pick(0, 1)
+    n = min(len(records), ctx.pick(8, 64, 64))
+    repeats, warmup = ctx.pick(2, 4, 7), ctx.pick(0, 1, 1)
     builder = SampleBuilder(
         image_size=int(cfg.data.image_size),
         scale_factor=float(cfg.data.scale_factor),
@@ -241,11 +241,11 @@ def run_loader(ctx: Context) -> list[dict[str, Any]]:
     dm = ctx.cached(f"dm:{id(cfg)}", lambda: common.datamodule(cfg))
     base = dm.train_dataloader()
     counts = list(range(0, (os.cpu_count() or 1) + 1))
-    timed = ctx.pick(2, 12)
+    timed = ctx.pick(2, 8, 12)
     need = 2 * counts[-1] + 1 + timed
     if len(base) < need:
         timed = max(1, len(base) - 2 * counts[-1] - 1)
-    repeats, warmup = ctx.pick(1, 5), 0
+    repeats, warmup = ctx.pick(1, 3, 5), 0
     loaders = {n: _loader_with(base, n) for n in counts}
     with common.quiet():
         rates = interleave(
@@ -327,9 +327,9 @@ def data_wait(cfg: Any, stage: str, module: Any, dm: Any, steps: int, root: str)
 def run_wait(ctx: Context, stage: str, more: tuple[str, ...] = ()) -> list[dict[str, Any]]:
     cfg = common.ctx_config(ctx, *more)
     dm = common.datamodule(cfg)
-    steps = ctx.pick(4, 24)
+    steps = ctx.pick(4, 12, 24)
     steps = min(steps, len(dm.train_dataloader()))
-    repeats = ctx.pick(1, 3)
+    repeats = ctx.pick(1, 2, 3)
     with common.quiet():
         module = common.build_stage(cfg, stage)
     root = str(ctx.work_dir / f"wait-{stage}")

@@ -20,9 +20,9 @@ TARGET = ("<=", 1.05)
 
 def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
     cfg = common.ctx_config(ctx)
-    steps = ctx.pick(4, 12)
-    repeats, warmup = ctx.pick(2, 7), ctx.pick(0, 1)
-    batches = common.training_batches(ctx, cfg, ctx.pick(4, 8))
+    steps = ctx.pick(4, 8, 12)
+    repeats, warmup = ctx.pick(2, 4, 7), ctx.pick(0, 1, 1)
+    batches = common.training_batches(ctx, cfg, ctx.pick(4, 8, 8))
     precision = common.precision_of(cfg, stage)
     with common.quiet():
         module = common.build_stage(cfg, stage)

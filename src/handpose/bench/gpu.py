@@ -48,8 +48,8 @@ def run_train(ctx: Context, stage: str) -> list[dict[str, Any]]:
         return [skipped(ctx, fig_id, title, reason, unit_id=fig_id, gpu=True)]
     cfg = _cfg(ctx)
     device = torch.device(ctx.device)
-    steps, repeats, warmup = ctx.pick(6, 22), ctx.pick(2, 5), 1
-    batches = common.training_batches(ctx, cfg, ctx.pick(4, 8))
+    steps, repeats, warmup = ctx.pick(6, 22, 22), ctx.pick(2, 5, 5), 1
+    batches = common.training_batches(ctx, cfg, ctx.pick(4, 8, 8))
     precision = common.precision_of(cfg, stage)
     with common.quiet():
         module = common.build_stage(cfg, stage)
@@ -109,11 +109,11 @@ def run_loader(ctx: Context) -> list[dict[str, Any]]:
     workers = int(cfg.data.num_workers)
     dm = ctx.cached(f"dm:{id(cfg)}", lambda: common.datamodule(cfg))
     loader = data._loader_with(dm.train_dataloader(), workers)
-    timed = min(ctx.pick(3, 16), len(loader) - 2 * workers - 1)
-    batches = common.training_batches(ctx, cfg, ctx.pick(4, 8))
+    timed = min(ctx.pick(3, 16, 16), len(loader) - 2 * workers - 1)
+    batches = common.training_batches(ctx, cfg, ctx.pick(4, 8, 8))
     with common.quiet():
         module = common.build_stage(cfg, "prior")
-    steps, repeats = ctx.pick(6, 22), ctx.pick(2, 4)
+    steps, repeats = ctx.pick(6, 22, 22), ctx.pick(2, 4, 4)
     root = str(ctx.work_dir / "gpu-loader")
     bs = common.batch_size(batches[0])
     values = interleave(

@@ -74,7 +74,7 @@ def exported_generator(ctx: Context, key: str, overrides: tuple[str, ...]) -> di
         size = int(cfg.data.image_size)
         path = str(ctx.work_dir / f"{key}.onnx")
         with common.quiet():
-            export_onnx(stage, path, size, exporter=ctx.pick("torchscript", "auto"))
+            export_onnx(stage, path, size, exporter=ctx.pick("torchscript", "auto", "auto"))
         diff = check_onnx(stage, path, size, batch_size=2, atol=float("inf"))
         return {
             "cfg": cfg,
@@ -93,7 +93,7 @@ def torch_vs_ort(ctx: Context, key: str, overrides: tuple[str, ...], batches: tu
     g = exported_generator(ctx, key, overrides)
     stage, session, size, cfg = g["stage"], g["session"], g["size"], g["cfg"]
     _, crops = test_images(ctx, cfg, size, max(batches))
-    repeats, warmup = ctx.pick(3, 20), ctx.pick(1, 3)
+    repeats, warmup = ctx.pick(3, 10, 20), ctx.pick(1, 2, 3)
     label = f"{cfg.model.backbone} at {size} px"
     out = []
     for batch in batches:
@@ -287,7 +287,7 @@ def run_mediapipe(ctx: Context) -> list[dict[str, Any]]:
         return [skipped(ctx, fig_id, title, MEDIAPIPE_MISSING, unit_id="inference.mediapipe")]
     g = exported_generator(ctx, "default", ())
     stage, session, size, cfg = g["stage"], g["session"], g["size"], g["cfg"]
-    count = ctx.pick(4, 32)
+    count = ctx.pick(4, 16, 32)
     images, crops = test_images(ctx, cfg, size, count)
     try:
         detect, what, close = mediapipe_detector(Path(cfg.paths.cache_dir))
@@ -313,7 +313,7 @@ def run_mediapipe(ctx: Context) -> list[dict[str, Any]]:
         i = next(it_ort)
         session.run(None, {"image": crops[i : i + 1].numpy()})
 
-    repeats, warmup = ctx.pick(4, 32), ctx.pick(1, 4)
+    repeats, warmup = ctx.pick(4, 16, 32), ctx.pick(1, 2, 4)
     try:
         times = interleave_calls(
             {"torch": run_torch, "ort": run_ort, "mediapipe": lambda: detect(mp_images[next(it_mp)])}, repeats, warmup

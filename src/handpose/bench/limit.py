@@ -47,7 +47,7 @@ def run_limit(ctx: Context) -> list[dict[str, Any]]:
     torch.manual_seed(0)
     encoder = ResNetEncoder(backbone).to(device).to(memory_format=torch.channels_last).train()
     image = torch.randn(bs, 3, size, size, device=device).contiguous(memory_format=torch.channels_last)
-    n = ctx.pick(1024, 2048)
+    n = ctx.pick(1024, 2048, 2048)
     emulated = device.type == "cpu" and not cpu_has_native_bf16()
     sizes = {torch.bfloat16: min(n, 512) if emulated else n, torch.float32: n}
     mats = {
@@ -63,7 +63,7 @@ def run_limit(ctx: Context) -> list[dict[str, Any]]:
         "matmul_bf16": lambda: torch.matmul(*mats[torch.bfloat16]),
         "matmul_fp32": lambda: torch.matmul(*mats[torch.float32]),
     }
-    repeats, warmup = ctx.pick(2, 15), ctx.pick(1, 3)
+    repeats, warmup = ctx.pick(2, 6, 15), ctx.pick(1, 2, 3)
     times = interleave_calls(fns, repeats, warmup, common.sync_for(device))
 
     def gflops(name: str, total: float) -> list[float]:

@@ -56,11 +56,11 @@ def child_peak_rss_mb(argv: list[str], env: dict[str, str], log_path: str) -> fl
 
 
 def run_peak_rss(ctx: Context) -> list[dict[str, Any]]:
-    steps = ctx.pick(1, 20)
+    steps = ctx.pick(1, 6, 20)
     env = {**os.environ, "WANDB_MODE": "disabled"}
     if ctx.cache_dir:
         env["HANDPOSE_CACHE"] = ctx.cache_dir
-    repeats = ctx.pick(1, 2)
+    repeats = ctx.pick(1, 1, 2)
     counter = iter(range(100))
 
     def train_child() -> float:
@@ -115,7 +115,7 @@ def run_peak_rss(ctx: Context) -> list[dict[str, Any]]:
 
 def run_checkpoint(ctx: Context) -> list[dict[str, Any]]:
     cfg = common.ctx_config(ctx)
-    batches = common.training_batches(ctx, cfg, ctx.pick(4, 8))
+    batches = common.training_batches(ctx, cfg, ctx.pick(4, 8, 8))
     out = []
     for stage in common.STAGES:
         with common.quiet():

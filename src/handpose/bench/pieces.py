@@ -201,8 +201,8 @@ def run_gcn(ctx: Context) -> list[dict[str, Any]]:
 
     feature_dim = FEATURE_DIMS[str(cfg.model.backbone)]
     options = OmegaConf.to_container(cfg.model.deformation_options)
-    batch = ctx.pick(16, 64)
-    repeats, warmup = ctx.pick(2, 30), ctx.pick(1, 5)
+    batch = ctx.pick(16, 64, 64)
+    repeats, warmup = ctx.pick(2, 15, 30), ctx.pick(1, 3, 5)
     res = gcn_timings(batch, feature_dim, repeats, warmup, **options)
     t = res["times"]
     settings = {"batch": batch, "feature_dim": feature_dim, **options, "threads": torch.get_num_threads()}
@@ -304,8 +304,8 @@ def run_hand_model(ctx: Context) -> list[dict[str, Any]]:
             )
             for k in ("embedded", "random_mano")
         ]
-    batch = ctx.pick(16, 64)
-    repeats, warmup = ctx.pick(3, 50), ctx.pick(1, 5)
+    batch = ctx.pick(16, 64, 64)
+    repeats, warmup = ctx.pick(3, 25, 50), ctx.pick(1, 3, 5)
     out = []
     for key, source, what in (
         ("embedded", "embedded", "the embedded model's arrays as a MANO pickle"),
@@ -343,7 +343,7 @@ def run_hand_model(ctx: Context) -> list[dict[str, Any]]:
 
 def run_critic_vs_generator(ctx: Context) -> list[dict[str, Any]]:
     cfg = common.ctx_config(ctx)
-    batches = common.training_batches(ctx, cfg, ctx.pick(4, 8))
+    batches = common.training_batches(ctx, cfg, ctx.pick(4, 8, 8))
     precision = common.precision_of(cfg, "adversarial")
     with common.quiet():
         module = common.build_stage(cfg, "adversarial")
@@ -365,7 +365,7 @@ def run_critic_vs_generator(ctx: Context) -> list[dict[str, Any]]:
         with loop.autocast():
             loop.critic_update(state["pred"], state["batch"])
 
-    repeats, warmup = ctx.pick(3, 20), ctx.pick(1, 3)
+    repeats, warmup = ctx.pick(3, 10, 20), ctx.pick(1, 2, 3)
     times = interleave_calls({"generator": forward_and_generator, "critic": critic}, repeats, warmup)
     settings = {
         "batch": common.batch_size(batches[0]),
@@ -435,7 +435,7 @@ def render_timings(size: int, n: int, repeats: int, warmup: int) -> dict[str, An
 def run_render(ctx: Context) -> list[dict[str, Any]]:
     cfg = common.ctx_config(ctx)
     size = int(cfg.data.reader_options.get("image_size", 128)) if cfg.data.name == "synthetic" else 128
-    n, repeats, warmup = ctx.pick(2, 10), ctx.pick(2, 5), ctx.pick(0, 1)
+    n, repeats, warmup = ctx.pick(2, 6, 10), ctx.pick(2, 3, 5), ctx.pick(0, 1, 1)
     res = render_timings(size, n, repeats, warmup)
     t = res["times"]
     return [
@@ -497,7 +497,7 @@ def run_adam(ctx: Context, stage: str) -> list[dict[str, Any]]:
     def stepper(opts: list[torch.optim.Optimizer]) -> Any:
         return lambda: [o.step() for o, n in zip(opts, steps) for _ in range(n)]
 
-    repeats, warmup = ctx.pick(3, 15), ctx.pick(1, 3)
+    repeats, warmup = ctx.pick(3, 8, 15), ctx.pick(1, 2, 3)
     with torch.no_grad():
         times = interleave_calls({name: stepper(opts) for name, opts in sides.items()}, repeats, warmup)
     settings = {"stage": stage, "optimizers": len(loop.optimizers), "steps_per_batch": steps,

@@ -99,6 +99,16 @@ def comparisons(default: str, rotation: str) -> list[tuple[str, str, str, str, s
     ]
 
 
+def compile_skipped(ctx: Context) -> str | None:
+    """Why the compiled copy is left out, or None where it is measured: compiling the encoder takes about a minute
+    per stage on a 2-core CPU, about as long as the rest of a stage's standard-size run, so only ``--full`` measures
+    it (where it has been 1.01-1.04 times the eager step so far: ``docs/performance.md``)."""
+    if ctx.size == "full":
+        return None
+    flag = "under --quick" if ctx.quick else "at the standard size"
+    return f"skipped {flag}: compiling the encoder takes about a minute per stage on a 2-core CPU; --full measures it"
+
+
 def _evaluate(module: Any, loop: common.PlainLoop, loader: Any, limit: int | None) -> float:
     """Root-relative validation EPE (mm) of ``module`` in ``loop``'s precision."""
     module.eval()
@@ -118,21 +128,16 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
     from handpose.utils.hardware import auto_precision, cpu_has_native_bf16
 
     cfg = common.ctx_config(ctx)
-    steps = max(2, ctx.steps or ctx.pick(4, 200))
-    warmup = min(ctx.pick(1, 5), steps - 1)  # the first step of the compiled copy compiles: never timed
+    steps = max(2, ctx.steps or ctx.pick(4, 40, 200))
+    warmup = min(ctx.pick(1, 5, 5), steps - 1)  # the first step of the compiled copy compiles: never timed
     default = common.precision_of(cfg, stage)  # the machine's choice unless trainer.precision= says otherwise
     if default not in ("bf16-mixed", "32-true"):
         default = auto_precision("cpu")
     emulated = not cpu_has_native_bf16()
     rotation = str(cfg.model.rotation)
     copies = variants(default, rotation)
-    names = [n for n in copies if not (ctx.quick and copies[n]["compile"])]
-    compile_note: str | None = (
-        "skipped under --quick: compiling the encoder takes about a minute per stage on a "
-        "2-core CPU; the full run measures it"
-        if ctx.quick
-        else None
-    )
+    compile_note = compile_skipped(ctx)
+    names = [n for n in copies if not (compile_note and copies[n]["compile"])]
     modules, loops = {}, {}
     with common.quiet():
         for name in names:
@@ -170,7 +175,7 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
                 continue
             if i >= warmup:
                 times[name].append((time.perf_counter() - t0) * 1e3)
-    val_limit = ctx.pick(2, None)
+    val_limit = ctx.pick(2, None, None)
     epe: dict[str, float | None] = {name: None for name in dropped}
     for name, module in modules.items():
         if name in dropped:

@@ -1,6 +1,7 @@
 """The Markdown summary (``docs/performance.md``) of a benchmark run's JSON.
 
-The file has three parts: a banner (for ``--quick`` runs: "quick smoke numbers, not the benchmark"), the
+The file has three parts: a banner (for ``--quick`` runs: "quick smoke numbers, not the benchmark"; for standard-size
+runs, what they measure less than ``--full``), the
 hand-written introduction, which is kept as it is when the file is regenerated, and the generated part below the
 ``GENERATED`` marker: the run, a summary table and one section per figure, each with the command that measures it.
 """
@@ -10,6 +11,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 from typing import Any
+
+from handpose.bench.core import run_size
 
 BANNER_START = "<!-- handpose.bench:banner (rewritten by python -m handpose.bench) -->"
 BANNER_END = "<!-- /handpose.bench:banner -->"
@@ -31,7 +34,7 @@ DEFAULT_INTRO = """# Performance
 
 Every figure is a ratio of two things measured side by side in the same run (medians of interleaved repeats after
 warm-up); absolute times are shown next to it only for orientation. `python -m handpose.bench` measures them
-(`--only NAME` for one, `--quick` for a smoke run, `--docs` to rewrite this page).
+(`--only NAME` for one, `--quick` for a smoke run, `--full` for the full repeats, `--docs` to rewrite this page).
 """
 
 GPU_NOT_RUN = (
@@ -87,16 +90,27 @@ def _target(fig: dict[str, Any]) -> str:
         return ""
     met = fig.get("meets_target")
     mark = "met" if met else ("**not met**" if met is False else "–")
+    r = fig.get("repeat_ratios")
+    if fig.get("target_within_spread") and r:
+        mark += f" (undecided: the repeats' middle half, {_fmt(r['q1'])}–{_fmt(r['q3'])}, spans it)"
     return f"{'≤' if t['op'] == '<=' else '≥'} {t['value']}: {mark}"
 
 
 def banner(result: dict[str, Any]) -> str:
-    if result.get("quick"):
+    size = run_size(result)
+    if size == "standard":
+        return (
+            "> **Standard-size numbers.** They come from `python -m handpose.bench` without `--full`: every figure in "
+            "a few minutes, with fewer repeats per figure, 40-step trainings for the precision group's EPE and "
+            "no `torch.compile` copy. Ratios are medians of fewer repeats, so their spread is "
+            "wider; the documented figures come from `python -m handpose.bench --full --docs` on a quiet machine."
+        )
+    if size == "quick":
         return (
             "> **Quick smoke numbers, not the benchmark.** They come from `python -m handpose.bench --quick` (a few "
             "iterations of every benchmark, small batches, on a machine shared with other jobs): they show that each "
             "measurement runs and what it reports, not how fast anything is. Regenerate this page with a full run on "
-            "a quiet machine: `python -m handpose.bench --docs`."
+            "a quiet machine: `python -m handpose.bench --full --docs`."
         )
     return (
         f"> Numbers of `{result.get('command', 'python -m handpose.bench')}` on {result['machine'].get('cpu', '?')} "
@@ -146,7 +160,7 @@ def _run_section(result: dict[str, Any], title: str, level: int = 2) -> list[str
     lines.append(f"- command: `{result.get('command', '')}`")
     lines.append(
         f"- started {result.get('started', '?')}, {result.get('seconds', 0):.0f} s in all"
-        f"{' (quick)' if result.get('quick') else ''}"
+        f" ({run_size(result)} size)"
     )
     lines.append(
         f"- machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores, {m.get('torch_threads', '?')} torch "
@@ -203,6 +217,12 @@ def _figure_section(f: dict[str, Any]) -> list[str]:
         )
     warm = f", after {f['warmup']} warm-up" if f.get("warmup") else ""
     lines.append(f"- repeats: {f['repeats']}{warm}")
+    r = f.get("repeat_ratios")
+    if r and r["n"] > 1:
+        lines.append(
+            f"- the ratio of each repeat's two sides (measured next to each other): median {_fmt(r['median'])}, "
+            f"middle half {_fmt(r['q1'])}–{_fmt(r['q3'])} ({r['n']} repeats)"
+        )
     for note in f.get("notes", []):
         lines.append(f"- {note}")
     lines += ["", f"command: `{f['command']}`", ""]
