@@ -150,8 +150,16 @@ def test_the_three_sizes_pick_their_value_and_name_their_flag_in_the_command():
 
 
 def test_a_result_keeps_its_size_and_an_old_one_reads_as_full(tmp_path):
-    from handpose.bench.__main__ import _merge
+    from handpose.bench.__main__ import _merge, _parser, _size
     from handpose.bench.core import run_size
+
+    # --docs measures at the full size unless --quick: the page only ever holds full-size (or quick) figures
+    assert [_size(_parser().parse_args(a)) for a in ([], ["--docs"], ["--quick", "--docs"], ["--full"])] == [
+        "standard",
+        "full",
+        "quick",
+        "full",
+    ]
 
     assert run_size({"quick": True}) == "quick" and run_size({"quick": False}) == "full"
     assert run_size({"quick": False, "size": "standard"}) == "standard"
