@@ -1,4 +1,5 @@
-"""``python -m handpose.bench``: a cheap ``--quick`` subset in process, its JSON schema and its Markdown.
+"""``python -m handpose.bench``: every benchmark at ``--quick`` in process (the CPU units, about 75 s on 2 cores, and
+the GPU mode's units on the CPU at a tiny size, about 30 s), its JSON schema and its Markdown.
 
 Speeds are never asserted (the numbers depend on the machine and its load); what is checked is that every figure is
 a ratio of two sides measured in the run, says how it was measured and how to measure it again, and that the
@@ -16,9 +17,19 @@ import torch
 from handpose.bench import UNITS, report, select_units
 from handpose.bench.__main__ import main
 
-#: Cheap units that still cover a composed config + Lightning (framework.prior), a piece measured against a
-#: reference library (pieces.hand_model) and an optional dependency's skip path (inference.mediapipe).
-SUBSET = "framework.prior,pieces.hand_model,inference.mediapipe"
+#: The GPU mode's code on the CPU at a tiny size (``--gpu --device cpu``; the paper configuration itself would take
+#: minutes a step there).
+GPU_ON_CPU = [
+    "--gpu",
+    "--device",
+    "cpu",
+    "--quick",
+    "model.backbone=resnet18",
+    "data.image_size=64",
+    "data.batch_size=4",
+    "data.num_samples={train:48,val:8,test:8}",
+    "data.num_workers=0",
+]
 FIGURE_KEYS = {
     "id",
     "group",
@@ -40,42 +51,76 @@ FIGURE_KEYS = {
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory, cache_dir):
     out = tmp_path_factory.mktemp("bench")
-    rc = main(["--quick", "--only", SUBSET, "--out", str(out), "--cache-dir", cache_dir])
+    rc = main(["--quick", "--out", str(out), "--cache-dir", cache_dir])
     result = json.loads((out / "performance.json").read_text())
     return rc, result, (out / "performance.md").read_text()
 
 
-def test_quick_subset_runs(quick_run):
+@pytest.fixture(scope="module")
+def gpu_run_on_cpu(tmp_path_factory, cache_dir):
+    out = tmp_path_factory.mktemp("bench-gpu")
+    rc = main([*GPU_ON_CPU, "--out", str(out), "--cache-dir", cache_dir])
+    return rc, json.loads((out / "performance_gpu.json").read_text())
+
+
+def _units_made_their_figures(result, units):
+    assert set(result["units"]) == {u.id for u in units}
+    for unit in units:
+        made = result["units"][unit.id]["figures"]
+        assert made and all(f == unit.id or f.startswith(unit.id + ".") for f in made), (unit.id, made)
+    assert [f["id"] for f in result["figures"]] == [f for u in units for f in result["units"][u.id]["figures"]]
+
+
+def test_quick_run_measures_every_unit(quick_run):
     rc, result, _ = quick_run
     assert rc == 0, result["errors"]
     assert result["errors"] == []
-    assert result["quick"] is True
-    assert set(result["units"]) == {"framework.prior", "pieces.hand_model", "inference.mediapipe"}
+    assert result["quick"] is True and result["size"] == "quick"
+    _units_made_their_figures(result, [u for u in UNITS if not u.gpu])
     ids = [f["id"] for f in result["figures"]]
     assert "framework.prior" in ids and "pieces.hand_model.embedded" in ids and "pieces.hand_model.random_mano" in ids
+    # the quick run skips only what it says it skips: the compiled copies, and MediaPipe where it cannot be had
+    for fig in result["figures"]:
+        if fig["skipped"]:
+            assert fig["id"].endswith(".compile") or fig["id"].startswith("inference.mediapipe"), fig
+
+
+def test_the_gpu_mode_runs_on_the_cpu_at_a_tiny_size(gpu_run_on_cpu):
+    rc, result = gpu_run_on_cpu
+    assert rc == 0, result["errors"]
+    assert result["gpu"] is True and result["errors"] == []
+    _units_made_their_figures(result, [u for u in UNITS if u.gpu])
+    for fig in result["figures"]:
+        _check_figure(fig)
+        assert fig["skipped"] is None, fig["skipped"]
+        assert "--gpu" in fig["command"] and "model.backbone=resnet18" in fig["command"]
+
+
+def _check_figure(fig):
+    assert FIGURE_KEYS <= set(fig), fig["id"]
+    assert fig["command"].startswith("python -m handpose.bench ") and "--only " in fig["command"]
+    assert "--quick" in fig["command"]
+    if fig["skipped"]:
+        assert fig["ratio"] is None and fig["a"] is None and fig["b"] is None
+        return
+    assert isinstance(fig["ratio"], float) and fig["ratio"] > 0
+    for key in ("a", "b"):
+        assert {"label", "value", "unit"} <= set(fig[key])
+        assert isinstance(fig[key]["value"], float)
+    assert fig["ratio"] == pytest.approx(fig["a"]["value"] / fig["b"]["value"], rel=1e-4)
+    assert isinstance(fig["repeats"], int) and fig["repeats"] >= 1
+    if "samples" in fig["a"]:
+        assert len(fig["a"]["samples"]) == fig["repeats"]
+    r = fig["repeat_ratios"]
+    if len(fig["a"].get("samples", [])) == len(fig["b"].get("samples", [])) > 0:
+        assert r is not None and r["q1"] <= r["median"] <= r["q3"] and r["n"] == len(fig["a"]["samples"])
 
 
 def test_every_figure_is_a_ratio_with_its_command(quick_run):
     _, result, _ = quick_run
     assert result["figures"]
     for fig in result["figures"]:
-        assert FIGURE_KEYS <= set(fig), fig["id"]
-        assert fig["command"].startswith("python -m handpose.bench ") and "--only " in fig["command"]
-        assert "--quick" in fig["command"]
-        if fig["skipped"]:
-            assert fig["ratio"] is None and fig["a"] is None and fig["b"] is None
-            continue
-        assert isinstance(fig["ratio"], float) and fig["ratio"] > 0
-        for key in ("a", "b"):
-            assert {"label", "value", "unit"} <= set(fig[key])
-            assert isinstance(fig[key]["value"], float)
-        assert fig["ratio"] == pytest.approx(fig["a"]["value"] / fig["b"]["value"], rel=1e-4)
-        assert isinstance(fig["repeats"], int) and fig["repeats"] >= 1
-        if "samples" in fig["a"]:
-            assert len(fig["a"]["samples"]) == fig["repeats"]
-        r = fig["repeat_ratios"]
-        if len(fig["a"].get("samples", [])) == len(fig["b"].get("samples", [])) > 0:
-            assert r is not None and r["q1"] <= r["median"] <= r["q3"] and r["n"] == len(fig["a"]["samples"])
+        _check_figure(fig)
 
 
 def test_the_command_selects_the_unit_that_made_the_figure(quick_run):
