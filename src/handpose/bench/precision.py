@@ -101,8 +101,8 @@ def comparisons(default: str, rotation: str) -> list[tuple[str, str, str, str, s
 
 def compile_skipped(ctx: Context) -> str | None:
     """Why the compiled copy is left out, or None where it is measured: compiling the encoder takes about a minute
-    per stage on a 2-core CPU, about as long as the rest of a stage's standard-size run, so only ``--full`` measures
-    it (where it has been 1.01-1.04 times the eager step so far: ``docs/performance.md``)."""
+    per stage on a 2-core CPU, longer than the rest of a stage's standard-size run (about 40 s), so only ``--full``
+    measures it (where it has been 0.995-1.04 times the eager step so far: ``docs/performance.md``)."""
     if ctx.size == "full":
         return None
     flag = "under --quick" if ctx.quick else "at the standard size"
