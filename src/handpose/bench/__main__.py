@@ -265,7 +265,7 @@ def _run(args: argparse.Namespace, units: list[Any], docs: Path) -> int:
         "schema": SCHEMA_VERSION,
         "command": command,
         "quick": args.quick,
-        "size": _size(args),
+        "size": ctx.size,
         "gpu": args.gpu,
         "started": time.strftime("%Y-%m-%d %H:%M:%S"),
         "overrides": [*base, *args.overrides],
@@ -276,7 +276,7 @@ def _run(args: argparse.Namespace, units: list[Any], docs: Path) -> int:
         "figures": [],
     }
     started = time.perf_counter()
-    print(f"handpose.bench: {len(units)} unit(s), {_size(args)} size, output {out}", flush=True)
+    print(f"handpose.bench: {len(units)} unit(s), {ctx.size} size, output {out}", flush=True)
     try:
         for i, unit in enumerate(units, 1):
             t0 = time.perf_counter()

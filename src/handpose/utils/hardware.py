@@ -6,8 +6,8 @@
 bf16 autocast pays off only where the hardware computes in bf16 natively: on CPUs with AMX or AVX-512 BF16 (Intel
 Sapphire Rapids and later, AMD Zen 4 and later) a step of the default model took 0.71x the fp32 time (a 2-core Xeon
 with AMX; EPE after the same 200 steps 47.3 vs 48.1 mm) and 0.85x on a 2-vCPU AMD EPYC with AVX-512 BF16 (Zen 5;
-46.29 vs 46.38 mm; larger batches gain more there: benchmarks/bench_batch_precision.py), while on a CPU with AVX2 only (most laptops, many cloud
-VMs) oneDNN has no bf16 kernels and autocast falls back to emulation: on a 2-vCPU AMD EPYC with AVX2, side by side,
+46.29 vs 46.38 mm; larger batches gain more there: benchmarks/bench_batch_precision.py), while on a CPU with AVX2
+only (most laptops, many cloud VMs) oneDNN has no bf16 kernels and autocast falls back to emulation: on a 2-vCPU AMD EPYC with AVX2, side by side,
 the default's ResNet-18 training step (batch 32, 64 px, channels-last) took 3428 ms in bf16 against 304 ms in fp32,
 and a 2048×2048 matmul ran at 0.30 against 183 GFLOP/s. On a GPU, bf16 needs compute capability 8.0 or newer
 (``torch.cuda.is_bf16_supported``).
