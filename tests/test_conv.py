@@ -78,6 +78,41 @@ def test_the_gradients_are_the_library_convolutions(case, layouts):
         )
 
 
+@pytest.mark.parametrize("layouts", [(True, True), (False, False)], ids=["channels_last", "contiguous"])
+@pytest.mark.parametrize("case", CASES)
+def test_under_bf16_autocast_the_gradients_are_the_library_convolutions_to_bf16_rounding(case, layouts):
+    """Under the CPU's bf16 autocast the fast path computes in bf16, as the library's convolution does there: the
+    same forward pass (autocast's own casts, then the library's call), an output in bf16, and input and weight
+    gradients as close to a float64 reference (on the same bf16-rounded operands) as the library's are."""
+    ref, fast, x = _pair(case, *layouts)
+    xr, xf = x.clone().requires_grad_(), x.clone().requires_grad_()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        yr, yf = ref(xr), fast(xf)
+    assert type(yf.grad_fn).__name__ == GEMM_NODE and yf.dtype == yr.dtype == torch.bfloat16
+    assert torch.equal(yr, yf)
+    g = torch.randn_like(yr, dtype=torch.float32).to(torch.bfloat16)
+    yr.backward(g)
+    yf.backward(g)
+    assert fast.weight.grad.dtype == torch.float32  # the parameter's gradient, through autocast's cast
+    ref64 = nn.Conv2d(
+        *[getattr(ref, a) for a in ("in_channels", "out_channels", "kernel_size", "stride", "padding", "dilation")],
+        bias=ref.bias is not None,
+    ).double()
+    ref64.load_state_dict({k: v.to(torch.bfloat16).double() for k, v in ref.state_dict().items()})
+    x64 = x.to(torch.bfloat16).double().requires_grad_()
+    ref64(x64).backward(g.double())
+    pairs = [("input", xf.grad, xr.grad, x64.grad), ("weight", fast.weight.grad, ref.weight.grad, ref64.weight.grad)]
+    if ref.bias is not None:
+        pairs.append(("bias", fast.bias.grad, ref.bias.grad, ref64.bias.grad))
+    for name, got, lib, exact in pairs:
+        scale = exact.abs().max().item()
+        err, lib_err = (got.double() - exact).abs().max().item(), (lib.double() - exact).abs().max().item()
+        assert err <= 2e-2 * scale, name  # bf16 has 8 significant bits
+        assert err <= 2 * lib_err + 1e-3 * scale, name  # and the fast path is no less exact than the library
+    for layout in (torch.contiguous_format, torch.channels_last):
+        assert fast.weight.grad.is_contiguous(memory_format=layout) == ref.weight.grad.is_contiguous(memory_format=layout)
+
+
 def test_the_library_path_wherever_the_fast_one_does_not_apply():
     conv = nn.Sequential(nn.Conv2d(8, 8, 3, padding=1))
     use_small_map_wgrad(conv, max_positions=4)
@@ -87,9 +122,14 @@ def test_the_library_path_wherever_the_fast_one_does_not_apply():
     assert type(conv(large).grad_fn).__name__ != GEMM_NODE  # 9 output positions > 4
     with torch.no_grad():
         assert conv(small).grad_fn is None
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # bf16 autocast takes it too (in bf16)
         out = conv(small)
-        assert out.dtype == torch.bfloat16 and type(out.grad_fn).__name__ != GEMM_NODE
+        assert out.dtype == torch.bfloat16 and type(out.grad_fn).__name__ == GEMM_NODE
+    with torch.autocast("cpu", dtype=torch.float16):  # but not another autocast dtype
+        out = conv(small)
+        assert out.dtype == torch.float16 and type(out.grad_fn).__name__ != GEMM_NODE
+    assert type(conv.double()(small.double()).grad_fn).__name__ != GEMM_NODE  # nor float64 (fp32 and bf16 only)
+    conv.float()
     conv.weight.requires_grad_(False)  # a frozen encoder (freeze_prior): no weight gradient to compute
     assert type(conv(small.requires_grad_()).grad_fn).__name__ != GEMM_NODE
     conv.weight.requires_grad_(True)

@@ -178,19 +178,43 @@ def test_stage3_resume_restores_both_optimisers_and_the_schedule(tmp_path):
 
 
 @pytest.mark.parametrize("precision", ["32-true", "bf16-mixed"])
-def test_stage3_fits_in_each_precision_with_the_update_that_allows_its_clipping(tmp_path, precision):
-    """Stage III clips its gradients every step; Lightning's mixed-precision plugins refuse to clip for a fused
-    optimiser, so under them the stages build the multi-tensor update, and the fused one in full precision."""
+def test_stage3_fits_in_each_precision_with_the_fused_update_and_its_gradients_clipped(tmp_path, precision):
+    """Stage III clips its gradients every step. Lightning's ``bf16-mixed`` plugin refuses to clip for a fused
+    optimiser (for fear of a scaler that bf16 does not have), so the stage clips them itself: the fused update in
+    both precisions, and every step's gradients within ``gradient_clip`` when the optimiser reads them."""
     torch.manual_seed(0)
-    stage = AdversarialStage(**SMALL, critic_options={"hidden": 32, "kcs_hidden": 32, "feature_hidden": 32})
-    assert stage.hparams.gradient_clip > 0  # the clipping that the mixed-precision plugins refuse for fused updates
+    clip = 1e-3  # far below the gradients' norm, so every step is clipped
+    stage = AdversarialStage(**SMALL, gradient_clip=clip, critic_options={"hidden": 32, "kcs_hidden": 32, "feature_hidden": 32})
+    norms: list[float] = []
+
+    def record(optimizer, *_):
+        grads = [p.grad for g in optimizer.param_groups for p in g["params"] if p.grad is not None]
+        norms.append(float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))))
+
+    class Hook(L.Callback):
+        def on_train_start(self, trainer, pl_module):
+            for opt in trainer.optimizers:
+                opt.register_step_pre_hook(record)
+
     trainer = L.Trainer(accelerator="cpu", max_steps=4, precision=precision, logger=False, enable_progress_bar=False,
                         enable_model_summary=False, enable_checkpointing=False, num_sanity_val_steps=0,
-                        limit_val_batches=0, default_root_dir=tmp_path)  # fmt: skip
+                        limit_val_batches=0, default_root_dir=tmp_path, callbacks=[Hook()])  # fmt: skip
     trainer.fit(stage, datamodule=_TinyData(n=2))
-    fused = precision == "32-true"
-    assert [bool(o.defaults["fused"]) for o in trainer.optimizers] == [fused, fused]
+    assert [bool(o.defaults["fused"]) for o in trainer.optimizers] == [True, True]
     assert stage.generator_steps == 2 and stage.critic_steps == 2 * stage.hparams.n_critic
+    assert len(norms) == stage.generator_steps + stage.critic_steps
+    assert max(norms) <= clip * (1 + 1e-4) and min(norms) > 0.5 * clip  # clipped, to the norm asked for
+
+
+def test_loss_scaled_training_keeps_the_update_lightning_can_unscale_and_clip():
+    """Under ``16-mixed`` (a ``GradScaler``) the stages build the multi-tensor update, which Lightning's plugin
+    unscales and clips; every other precision gets the fused one."""
+    stage = AdversarialStage(**SMALL)
+    built = {}
+    for precision in ("16-mixed", "bf16-mixed", "32-true"):
+        stage.precision_without_trainer = precision
+        built[precision] = [bool(o.defaults["fused"]) for o in (stage._generator_optimizer(), stage._critic_optimizer())]
+    assert built == {"16-mixed": [False, False], "bf16-mixed": [True, True], "32-true": [True, True]}
 
 
 def test_nan_loss_is_skipped_then_fatal():
@@ -294,6 +318,28 @@ def test_the_stages_adam_gives_the_per_parameter_loops_values(channels_last):
         for (name, a), b in pairs:
             assert a.stride() == b.stride(), name
             torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7, msg=f"{name} after step {step}")
+
+
+def test_the_fused_adam_steps_channels_last_weights_in_place_without_a_reordering_copy():
+    """torch 2.14's fused CPU kernel reorders a channels-last gradient into a contiguous copy on every step; the
+    stages' ``adam`` hands it memory-order views instead, so a step copies nothing, and its values are the
+    per-parameter loop's (the test above and ``test_the_stages_adam_gives_the_per_parameter_loops_values``)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    gen = torch.Generator().manual_seed(0)
+    for ours in (False, True):
+        weight = torch.nn.Parameter(torch.randn(8, 4, 3, 3, generator=gen).contiguous(memory_format=torch.channels_last))
+        # the control: the library's own fused Adam on the same kind of weight
+        opt = adam([weight], lr=0.1) if ours else torch.optim.Adam([weight], lr=0.1, fused=True)
+        weight.grad = torch.randn(8, 4, 3, 3, generator=gen).contiguous(memory_format=torch.channels_last)
+        opt.step()  # (the state is created here)
+        storage = weight.untyped_storage().data_ptr()
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            opt.step()
+        ops = [e.name for e in prof.events()]
+        assert "aten::_fused_adam_" in ops
+        assert ("aten::clone" in ops) != ours, ops  # the library's kernel copies the gradient; ours copies nothing
+        assert weight.untyped_storage().data_ptr() == storage and weight.is_contiguous(memory_format=torch.channels_last)
 
 
 def test_the_fused_adam_steps_right_when_a_gradient_or_state_has_another_layout():

@@ -15,9 +15,11 @@ and the renderer's rasteriser vs a whole synthetic sample.
 * ``pieces.render``: ``render_mesh`` alone vs a complete synthetic sample (pose, background, raster, shading, noise)
   at the configured render size, one process.
 * ``pieces.adam.<stage>``: the optimiser step(s) of one training batch with the stage's Adam as it builds it (the
-  fused update with its layout guard, :func:`~handpose.stages.base.adam`) vs the same optimisers with the
-  multi-tensor ``foreach`` update, and (in the notes) PyTorch's CPU default, the per-parameter loop; same
-  parameters, gradients and state (the values agree to float rounding, a test checks).
+  fused update with its layout guard, given channels-last tensors as memory-order views,
+  :func:`~handpose.stages.base.adam`) vs the same optimisers with the multi-tensor ``foreach`` update, and (in the
+  notes) PyTorch's CPU default, the per-parameter loop; ``pieces.adam.<stage>.views``: the same update vs torch's
+  fused Adam handed the channels-last tensors themselves. Same parameters, gradients and state (the values agree
+  to float rounding, a test checks).
 """
 
 from __future__ import annotations
@@ -462,8 +464,10 @@ def run_render(ctx: Context) -> list[dict[str, Any]]:
 # Adam: the stages' fused update vs the multi-tensor and per-parameter ones
 # ----------------------------------------------------------------------------------------------------------------
 
-#: The three ways ``torch.optim.Adam`` updates: (figure side, group settings).
+#: The ways ``torch.optim.Adam`` updates: (figure side, group settings). ``views`` is the stages' own
+#: (:func:`handpose.stages.base.adam`: the fused kernel given channels-last tensors as memory-order views).
 ADAM_UPDATES = {
+    "views": {"fused": True, "foreach": False},
     "fused": {"fused": True, "foreach": False},
     "foreach": {"fused": False, "foreach": True},
     "loop": {"fused": False, "foreach": False},
@@ -473,13 +477,14 @@ ADAM_UPDATES = {
 def _with_update(opt: torch.optim.Optimizer, update: str) -> torch.optim.Optimizer:
     """A copy of ``opt`` on the same parameters with its state, its update set to ``update`` (:data:`ADAM_UPDATES`),
     and the layout guard of :func:`handpose.stages.base.adam` where it is fused."""
-    from handpose.stages.base import match_layouts
+    from handpose.stages.base import _MemoryOrderAdam, match_layouts
 
-    twin = type(opt)([{**g, **ADAM_UPDATES[update]} for g in opt.param_groups], **ADAM_UPDATES[update])
+    cls = _MemoryOrderAdam if update == "views" else torch.optim.Adam
+    twin = cls([{**g, **ADAM_UPDATES[update]} for g in opt.param_groups], **ADAM_UPDATES[update])
     twin.load_state_dict(opt.state_dict())
     for group in twin.param_groups:
         group.update(ADAM_UPDATES[update])
-    if update == "fused":
+    if ADAM_UPDATES[update]["fused"]:
         twin.register_step_pre_hook(match_layouts)
     return twin
 
@@ -501,27 +506,43 @@ def run_adam(ctx: Context, stage: str) -> list[dict[str, Any]]:
     with torch.no_grad():
         times = interleave_calls({name: stepper(opts) for name, opts in sides.items()}, repeats, warmup)
     settings = {"stage": stage, "optimizers": len(loop.optimizers), "steps_per_batch": steps,
-                "parameters": sum(p.numel() for o in loop.optimizers for g in o.param_groups for p in g["params"])}  # fmt: skip
+                "parameters": sum(p.numel() for o in loop.optimizers for g in o.param_groups for p in g["params"]),
+                "channels_last_encoder": bool(module.hparams.channels_last)}  # fmt: skip
+    ours = "fused=True, channels-last tensors as memory-order views, with the layout guard (the stages' update)"
     return [
         figure(
             ctx,
             f"pieces.adam.{stage}",
-            f"stage {stage}: Adam's fused update (the stages' in fp32) vs the multi-tensor (foreach) update",
-            timed_side("fused=True with the layout guard (the stages' update, fp32)", times["fused"], "ms/batch"),
-            timed_side("foreach=True (the stages' update under mixed precision)", times["foreach"], "ms/batch"),
+            f"stage {stage}: Adam's fused update (the stages') vs the multi-tensor (foreach) update",
+            timed_side(ours, times["views"], "ms/batch"),
+            timed_side("foreach=True (the stages' update under 16-mixed)", times["foreach"], "ms/batch"),
             repeats,
             "optimiser time per training batch, fused / foreach",
             "lower",
             settings=settings,
             notes=[
                 (
-                    f"per-parameter loop (PyTorch's CPU default): {median(times['loop']):.1f} ms/batch; fused "
-                    f"{median(times['fused']) / median(times['loop']):.3f}× of it"
+                    f"per-parameter loop (PyTorch's CPU default): {median(times['loop']):.1f} ms/batch; the stages' "
+                    f"update {median(times['views']) / median(times['loop']):.3f}× of it"
                 )
             ],
             warmup=warmup,
             unit_id=f"pieces.adam.{stage}",
-        )
+        ),
+        figure(
+            ctx,
+            f"pieces.adam.{stage}.views",
+            f"stage {stage}: the fused kernel given memory-order views vs given the channels-last tensors themselves",
+            timed_side(ours, times["views"], "ms/batch"),
+            timed_side("fused=True with the layout guard (torch's own, which copies each channels-last gradient)",
+                       times["fused"], "ms/batch"),  # fmt: skip
+            repeats,
+            "optimiser time per training batch, views / torch's fused",
+            "lower",
+            settings=settings,
+            warmup=warmup,
+            unit_id=f"pieces.adam.{stage}",
+        ),
     ]
 
 

@@ -10,10 +10,15 @@ weight gradient as one product; a default stage-I step (ResNet-18) takes 0.81× 
 :class:`SmallMapConv2d` keeps everything else of :class:`torch.nn.Conv2d`: the forward pass and the input gradient
 are the library's own calls, the parameters and their names are the same (checkpoints load either way), and the
 weight gradient is the same sum, ``∂L/∂W = Σ_b ∂L/∂Y_b · unfold(X_b)ᵀ``, accumulated in another order (it agrees with
-the library's to float rounding; tested). It takes this path only where it pays and is safe: on the CPU, in fp32
-(not under autocast), with gradients enabled, ``groups == 1``, zero padding given as numbers, and an output map of
-at most ``max_positions`` positions (H × W). Everywhere else — inference, export, a GPU, bf16 autocast, larger
-maps — it is ``nn.Conv2d`` exactly.
+the library's to float rounding; tested). It takes this path only where it pays and is safe: on the CPU, in fp32 or
+under the CPU's bf16 autocast (then in bf16, after the casts autocast itself would make), with gradients enabled,
+``groups == 1``, zero padding given as numbers, and an output map of at most ``max_positions`` positions (H × W).
+Everywhere else — inference, export, a GPU, another autocast dtype, larger maps — it is ``nn.Conv2d`` exactly.
+
+In bf16 the library's weight gradient on small maps is slow as well: on a 2-vCPU AMD EPYC with AVX-512 BF16 (Zen 5,
+batch 32, channels-last), the 512 → 512 3 × 3 convolution on 2 × 2 maps took 7.8 ms for oneDNN's bf16 weight
+gradient and 1.4 ms for the bf16 matrix product (3.5 ms its forward pass), and a ResNet-18 forward + backward at
+64 px took 0.88 × as long with the product on the last block's maps (187 → 160 ms, interleaved repeats).
 """
 
 from __future__ import annotations
@@ -108,25 +113,38 @@ class SmallMapConv2d(nn.Conv2d):
 
     max_positions: int = DEFAULT_MAX_POSITIONS
 
-    def _takes_gemm_path(self, x: Tensor) -> bool:
-        return (
+    def _gemm_dtype(self, x: Tensor) -> torch.dtype | None:
+        """The dtype this call computes in on the matrix-product path — fp32, or bf16 under the CPU's bf16 autocast
+        — or ``None`` where it takes the library's path."""
+        if not (
             self.max_positions > 0
             and x.device.type == "cpu"
-            and x.dtype == torch.float32
+            and x.dtype in (torch.float32, torch.bfloat16)
             and torch.is_grad_enabled()
             and self.weight.requires_grad
-            and not torch.is_autocast_enabled("cpu")
             and self.groups == 1
             and self.padding_mode == "zeros"
             and not isinstance(self.padding, str)
             and x.dim() == 4
             and output_positions(self, x.shape[-2], x.shape[-1]) <= self.max_positions
-        )
+        ):
+            return None
+        if torch.is_autocast_enabled("cpu"):
+            dtype = torch.get_autocast_dtype("cpu")
+            return dtype if dtype == torch.bfloat16 else None
+        return x.dtype if x.dtype == self.weight.dtype else None
 
     def _conv_forward(self, input: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-        if self._takes_gemm_path(input):
+        dtype = self._gemm_dtype(input)
+        if dtype is None:
+            return super()._conv_forward(input, weight, bias)
+        if not torch.is_autocast_enabled("cpu"):
             return _GemmWeightGradConv.apply(input, weight, bias, self.stride, self.padding, self.dilation)
-        return super()._conv_forward(input, weight, bias)
+        # Under autocast: the casts autocast would make for a convolution (input, weight and bias to its dtype), then
+        # the same function outside autocast; the weight's gradient flows back through its cast to fp32.
+        with torch.autocast("cpu", enabled=False):
+            b = None if bias is None else bias.to(dtype)
+            return _GemmWeightGradConv.apply(input.to(dtype), weight.to(dtype), b, self.stride, self.padding, self.dilation)
 
     def extra_repr(self) -> str:
         return f"{super().extra_repr()}, max_positions={self.max_positions}"

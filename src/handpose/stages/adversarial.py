@@ -40,7 +40,7 @@ class AdversarialStage(GeneratorStage):
         lambda_wass: weight of the generator's adversarial term.
         critic_lr, critic_betas: the critic's Adam.
         n_critic: critic steps per generator step (per batch).
-        gradient_clip: max gradient norm for both optimisers (0 disables), applied through ``self.clip_gradients``.
+        gradient_clip: max gradient norm for both optimisers (0 disables), applied before every step (:meth:`_clip`).
         max_bad_steps: consecutive non-finite losses of one optimiser that are tolerated (that optimiser's step is
             skipped); the next one stops training with a ``FloatingPointError``. The critic and the generator count
             separately: a finite critic loss does not excuse a generator that only produces non-finite losses.
@@ -85,7 +85,7 @@ class AdversarialStage(GeneratorStage):
         return max(self.bad_steps_by_optimizer.values())
 
     def _critic_optimizer(self) -> torch.optim.Optimizer:
-        return adam(self.critic.parameters(), self.mixed_precision(), lr=self.hparams.critic_lr,
+        return adam(self.critic.parameters(), self.scaled_gradients(), lr=self.hparams.critic_lr,
                     betas=tuple(self.hparams.critic_betas))  # fmt: skip
 
     def configure_optimizers(self) -> Any:
@@ -120,12 +120,22 @@ class AdversarialStage(GeneratorStage):
         opt.zero_grad(set_to_none=True)
         self.manual_backward(loss)
         if self.hparams.gradient_clip > 0:
-            self.clip_gradients(opt, gradient_clip_val=self.hparams.gradient_clip, gradient_clip_algorithm="norm")
+            self._clip(opt)
         opt.step()
         if self.lr_interval == "step":
             scheds = self._schedulers()
             if scheds:
                 scheds[self.OPTIMIZERS.index(which)].step()
+
+    def _clip(self, opt: Any) -> None:
+        """Clip ``opt``'s gradients to an L2 norm of ``gradient_clip``. With loss-scaled gradients (``16-mixed``)
+        through Lightning's ``clip_gradients``; otherwise with ``torch.nn.utils.clip_grad_norm_`` on the optimiser's
+        parameters — what Lightning's clipping does without a scaler, but also for the fused Adam update, which
+        Lightning's ``bf16-mixed`` plugin refuses to clip for although it scales nothing (:func:`adam`)."""
+        if self.scaled_gradients():
+            self.clip_gradients(opt, gradient_clip_val=self.hparams.gradient_clip, gradient_clip_algorithm="norm")
+        else:
+            torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], self.hparams.gradient_clip)
 
     def _schedulers(self) -> list[Any]:
         try:

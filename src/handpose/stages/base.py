@@ -37,15 +37,18 @@ FUSED_DEVICES = ("cpu", "cuda")
 _ADAM_STATE = ("exp_avg", "exp_avg_sq", "max_exp_avg_sq")
 
 
-def adam(params: Any, mixed_precision: bool = False, **kwargs: Any) -> torch.optim.Adam:
+def adam(params: Any, scaled_gradients: bool = False, **kwargs: Any) -> torch.optim.Adam:
     """``torch.optim.Adam`` with its fused update (one kernel over all tensors, the same values as the per-parameter
-    loop to float rounding; tested) where every parameter is on a CPU or CUDA device and training is not under a
-    mixed-precision plugin, its multi-tensor (``foreach``) update otherwise — PyTorch itself would pick the
-    per-parameter loop on the CPU.
+    loop to float rounding; tested) where every parameter is on a CPU or CUDA device and the gradients are not
+    scaled, its multi-tensor (``foreach``) update otherwise — PyTorch itself would pick the per-parameter loop on the
+    CPU, and on the CPU the multi-tensor update is that loop too (one kernel per tensor and operation: about twice
+    the fused update's time for the default encoder; ``python -m handpose.bench --only pieces.adam``).
 
-    ``mixed_precision``: the stage trains under Lightning's ``16-mixed`` or ``bf16-mixed`` plugin, whose gradient
-    clipping refuses a fused optimiser ("does not allow for gradient clipping because it performs unscaling of
-    gradients internally"; stage III clips every step), so the update is the multi-tensor one there.
+    ``scaled_gradients``: the stage trains under Lightning's ``16-mixed`` plugin, whose ``GradScaler`` unscales the
+    gradients before the step and whose clipping refuses an optimiser that unscales them itself ("does not allow
+    for gradient clipping because it performs unscaling of gradients internally"), as the fused one does; so the
+    update is the multi-tensor one there. ``bf16-mixed`` scales nothing, so it keeps the fused update (stage III
+    clips its gradients itself there, :meth:`handpose.stages.AdversarialStage._clip`).
 
     In torch 2.14 the fused CPU kernel updates the wrong elements when a gradient's memory layout differs from its
     parameter's (measured: a channels-last weight with a contiguous gradient gets steps of the wrong sign, silently,
@@ -55,12 +58,35 @@ def adam(params: Any, mixed_precision: bool = False, **kwargs: Any) -> torch.opt
     differs from its parameter's into the parameter's layout before every step."""
     params = list(params)
     tensors = [p for g in params for p in (g["params"] if isinstance(g, dict) else [g])]
-    fused = not mixed_precision and bool(tensors)
+    fused = not scaled_gradients and bool(tensors)
     fused = fused and all(p.device.type in FUSED_DEVICES and p.is_floating_point() for p in tensors)
-    opt = torch.optim.Adam(params, **({"fused": True} if fused else {"foreach": True}), **kwargs)
+    opt = (_MemoryOrderAdam(params, fused=True, **kwargs) if fused else torch.optim.Adam(params, foreach=True, **kwargs))
     if fused:
         opt.register_step_pre_hook(match_layouts)
     return opt
+
+
+class _MemoryOrderAdam(torch.optim.Adam):
+    """``torch.optim.Adam(fused=True)`` that hands the fused kernel each channels-last parameter, its gradient and
+    its state as views in memory order (``permute(0, 2, 3, 1)``: contiguous, the same storage), so the update stays
+    element-wise over the same memory. The torch 2.14 CPU kernel calls ``grad.contiguous()``, which for a
+    channels-last gradient is a reordering copy on every step, and its update then walks the operands in different
+    orders: on a 512 × 512 × 3 × 3 weight the step took 2.4 × as long as on a contiguous one (5.0 vs 2.1 ms), and the
+    encoder's channels-last weights made Adam 7–9 % of a default stage-I step. Requires what :func:`match_layouts`
+    (a step pre-hook, run before this) guarantees: every gradient and state tensor in its parameter's layout."""
+
+    def _init_group(self, group, params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, state_steps):  # type: ignore[no-untyped-def, override]
+        has_complex = super()._init_group(group, params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, state_steps)
+        for tensors in (params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs):
+            tensors[:] = [_memory_order(t) for t in tensors]
+        return has_complex
+
+
+def _memory_order(t: Tensor) -> Tensor:
+    """A channels-last 4-D tensor as its contiguous memory-order view (N, H, W, C); any other tensor as it is."""
+    if t.dim() == 4 and not t.is_contiguous() and t.is_contiguous(memory_format=torch.channels_last):
+        return t.permute(0, 2, 3, 1)
+    return t
 
 
 def match_layouts(optimizer: torch.optim.Optimizer, *_: Any) -> None:
@@ -436,20 +462,23 @@ class HandPoseStage(L.LightningModule):
 
     def _generator_optimizer(self) -> torch.optim.Optimizer:
         hp = self.hparams
-        return adam(self.generator_parameters(), self.mixed_precision(), lr=hp.lr, betas=tuple(hp.betas),
+        return adam(self.generator_parameters(), self.scaled_gradients(), lr=hp.lr, betas=tuple(hp.betas),
                     weight_decay=hp.weight_decay)  # fmt: skip
 
     #: The precision the optimisers are built for when no Trainer is attached (the benchmarks' plain loop sets it).
     precision_without_trainer: str = "32-true"
 
-    def mixed_precision(self) -> bool:
-        """Whether this stage trains under a mixed-precision plugin (``16-mixed``, ``bf16-mixed``): its Trainer's
-        precision, or :attr:`precision_without_trainer` without one. Decides the optimisers' update (:func:`adam`)."""
+    def training_precision(self) -> str:
+        """The precision this stage trains in: its Trainer's, or :attr:`precision_without_trainer` without one."""
         try:
-            precision = self.trainer.precision
+            return str(self.trainer.precision)
         except RuntimeError:  # not attached to a Trainer
-            precision = self.precision_without_trainer
-        return str(precision).endswith("-mixed")
+            return self.precision_without_trainer
+
+    def scaled_gradients(self) -> bool:
+        """Whether this stage's gradients are loss-scaled (Lightning's ``16-mixed`` and its ``GradScaler``; not
+        ``bf16-mixed``, which needs no scaling). Decides the optimisers' update (:func:`adam`)."""
+        return self.training_precision().startswith("16")
 
     #: How the cosine schedule steps: ``"epoch"`` (over ``max_epochs``) or ``"step"`` (over the optimiser steps of a
     #: budget in steps, ``trainer.max_steps``); set by :meth:`_cosine_schedulers`.

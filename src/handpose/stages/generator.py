@@ -111,7 +111,7 @@ class GeneratorStage(HandPoseStage):
         prior = super().generator_parameters()
         groups = [{"params": prior}] if prior else []
         groups.append({"params": list(self.deform.parameters()), "lr": hp.deformation_lr or hp.lr})
-        return adam(groups, self.mixed_precision(), lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
+        return adam(groups, self.scaled_gradients(), lr=hp.lr, betas=tuple(hp.betas), weight_decay=hp.weight_decay)
 
     # Report the prior next to the refinement, so each run shows what the deformation adds.
     def _evaluate_batch(self, metric: EvalMetrics, batch: dict[str, Tensor], pred: Prediction) -> None:
