@@ -509,6 +509,7 @@ def run_adam(ctx: Context, stage: str) -> list[dict[str, Any]]:
                 "parameters": sum(p.numel() for o in loop.optimizers for g in o.param_groups for p in g["params"]),
                 "channels_last_encoder": bool(module.hparams.channels_last)}  # fmt: skip
     ours = "fused=True, channels-last tensors as memory-order views, with the layout guard (the stages' update)"
+    torchs = "fused=True with the layout guard (torch's own, which copies each channels-last gradient)"
     return [
         figure(
             ctx,
@@ -534,8 +535,7 @@ def run_adam(ctx: Context, stage: str) -> list[dict[str, Any]]:
             f"pieces.adam.{stage}.views",
             f"stage {stage}: the fused kernel given memory-order views vs given the channels-last tensors themselves",
             timed_side(ours, times["views"], "ms/batch"),
-            timed_side("fused=True with the layout guard (torch's own, which copies each channels-last gradient)",
-                       times["fused"], "ms/batch"),  # fmt: skip
+            timed_side(torchs, times["fused"], "ms/batch"),
             repeats,
             "optimiser time per training batch, views / torch's fused",
             "lower",

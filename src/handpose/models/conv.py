@@ -144,7 +144,9 @@ class SmallMapConv2d(nn.Conv2d):
         # the same function outside autocast; the weight's gradient flows back through its cast to fp32.
         with torch.autocast("cpu", enabled=False):
             b = None if bias is None else bias.to(dtype)
-            return _GemmWeightGradConv.apply(input.to(dtype), weight.to(dtype), b, self.stride, self.padding, self.dilation)
+            return _GemmWeightGradConv.apply(
+                input.to(dtype), weight.to(dtype), b, self.stride, self.padding, self.dilation
+            )
 
     def extra_repr(self) -> str:
         return f"{super().extra_repr()}, max_positions={self.max_positions}"

@@ -135,7 +135,8 @@ class AdversarialStage(GeneratorStage):
         if self.scaled_gradients():
             self.clip_gradients(opt, gradient_clip_val=self.hparams.gradient_clip, gradient_clip_algorithm="norm")
         else:
-            torch.nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], self.hparams.gradient_clip)
+            params = [p for g in opt.param_groups for p in g["params"]]
+            torch.nn.utils.clip_grad_norm_(params, self.hparams.gradient_clip)
 
     def _schedulers(self) -> list[Any]:
         try:

@@ -73,7 +73,10 @@ class _MemoryOrderAdam(torch.optim.Adam):
     channels-last gradient is a reordering copy on every step, and its update then walks the operands in different
     orders: on a 512 × 512 × 3 × 3 weight the step took 2.4 × as long as on a contiguous one (5.0 vs 2.1 ms), and the
     encoder's channels-last weights made Adam 7–9 % of a default stage-I step. Requires what :func:`match_layouts`
-    (a step pre-hook, run before this) guarantees: every gradient and state tensor in its parameter's layout."""
+    (a step pre-hook, run before this) guarantees: every gradient and state tensor in its parameter's layout.
+    It overrides ``Adam._init_group``, which gathers those tensors — a private method of the pinned torch 2.14
+    (``tests/test_stages.py`` checks the values against the per-parameter loop and that no copy is made, so a torch
+    whose method differs fails there, not silently)."""
 
     def _init_group(self, group, params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, state_steps):  # type: ignore[no-untyped-def, override]
         has_complex = super()._init_group(group, params, grads, exp_avgs, exp_avg_sqs, max_exp_avg_sqs, state_steps)
