@@ -322,24 +322,33 @@ def test_the_stages_adam_gives_the_per_parameter_loops_values(channels_last):
 
 def test_the_fused_adam_steps_channels_last_weights_in_place_without_a_reordering_copy():
     """torch 2.14's fused CPU kernel reorders a channels-last gradient into a contiguous copy on every step; the
-    stages' ``adam`` hands it memory-order views instead, so a step copies nothing, and its values are the
-    per-parameter loop's (the test above and ``test_the_stages_adam_gives_the_per_parameter_loops_values``)."""
+    stages' ``adam`` hands it memory-order views instead, so a step copies nothing — and changes nothing else: its
+    steps are torch's own fused steps bit for bit (so an fp32 run's numbers do not move), and the per-parameter
+    loop's to rounding (``test_the_stages_adam_gives_the_per_parameter_loops_values``)."""
     from torch.profiler import ProfilerActivity, profile
 
     gen = torch.Generator().manual_seed(0)
+    start = torch.randn(8, 4, 3, 3, generator=gen).contiguous(memory_format=torch.channels_last)
+    grads = [torch.randn(8, 4, 3, 3, generator=gen).contiguous(memory_format=torch.channels_last) for _ in range(3)]
+    weights = {}
     for ours in (False, True):
-        weight = torch.nn.Parameter(torch.randn(8, 4, 3, 3, generator=gen).contiguous(memory_format=torch.channels_last))
-        # the control: the library's own fused Adam on the same kind of weight
+        weight = torch.nn.Parameter(start.clone())
+        # the control: the library's own fused Adam on the same weight and gradients
         opt = adam([weight], lr=0.1) if ours else torch.optim.Adam([weight], lr=0.1, fused=True)
-        weight.grad = torch.randn(8, 4, 3, 3, generator=gen).contiguous(memory_format=torch.channels_last)
-        opt.step()  # (the state is created here)
         storage = weight.untyped_storage().data_ptr()
-        with profile(activities=[ProfilerActivity.CPU]) as prof:
-            opt.step()
-        ops = [e.name for e in prof.events()]
-        assert "aten::_fused_adam_" in ops
-        assert ("aten::clone" in ops) != ours, ops  # the library's kernel copies the gradient; ours copies nothing
+        for i, g in enumerate(grads):
+            weight.grad = g.clone()
+            if i < 2:
+                opt.step()
+                continue
+            with profile(activities=[ProfilerActivity.CPU]) as prof:
+                opt.step()
+            ops = [e.name for e in prof.events()]
+            assert "aten::_fused_adam_" in ops
+            assert ("aten::clone" in ops) != ours, ops  # the library's kernel copies the gradient; ours copies nothing
         assert weight.untyped_storage().data_ptr() == storage and weight.is_contiguous(memory_format=torch.channels_last)
+        weights[ours] = weight.detach()
+    assert not torch.equal(weights[True], start) and torch.equal(weights[True], weights[False])
 
 
 def test_the_fused_adam_steps_right_when_a_gradient_or_state_has_another_layout():
