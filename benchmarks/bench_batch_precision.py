@@ -21,7 +21,6 @@ and runs anyway. ``HANDPOSE_CACHE`` moves the render cache.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -74,8 +73,6 @@ def main(argv: list[str] | None = None) -> int:
     if any(b < 1 for b in args.batches) or args.blocks < 1 or args.steps < 1:
         p.error("--batches, --blocks and --steps must be positive")
 
-    import torch
-
     from handpose.utils.hardware import cpu_has_native_bf16
 
     native = cpu_has_native_bf16()
@@ -92,9 +89,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {r['batch']} | {r['precision']} | {r['ms_per_step']:.1f} | {r['img_per_s']:.0f} | "
               f"{r['img_per_s'] / same:.2f} × | {vs32} |")  # fmt: skip
     if args.json:
-        info = {"torch": torch.__version__, "threads": torch.get_num_threads(), "native_bf16": native,
-                "overrides": args.overrides, "blocks": args.blocks, "steps": args.steps}  # fmt: skip
-        args.json.write_text(json.dumps({"info": info, "results": results}, indent=2))
+        from handpose.bench.common import write_script_json
+
+        write_script_json(args.json, args.overrides, results, blocks=args.blocks, steps=args.steps)
     return 0
 
 

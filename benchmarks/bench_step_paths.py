@@ -26,7 +26,6 @@ On a CPU without native bf16 the bf16 sides are emulated and ten times slower; `
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -120,8 +119,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.blocks < 1 or args.steps < 1:
         p.error("--blocks and --steps must be positive")
 
-    import torch
-
     from handpose.utils.hardware import cpu_has_native_bf16
 
     native = cpu_has_native_bf16()
@@ -136,9 +133,9 @@ def main(argv: list[str] | None = None) -> int:
         cells = [f"{v:.1f}" for v in r["ms_per_step"].values()] + [f"{v:.3f}" for v in r["ratios"].values()]
         print(f"| {stage} | " + " | ".join(cells) + " |")
     if args.json:
-        info = {"torch": torch.__version__, "threads": torch.get_num_threads(), "native_bf16": native,
-                "overrides": args.overrides, "blocks": args.blocks, "steps": args.steps}  # fmt: skip
-        args.json.write_text(json.dumps({"info": info, "results": results}, indent=2))
+        from handpose.bench.common import write_script_json
+
+        write_script_json(args.json, args.overrides, results, blocks=args.blocks, steps=args.steps)
     return 0
 
 

@@ -361,6 +361,20 @@ def lightning_block(
     return timer.intervals_ms(skip)
 
 
+def write_script_json(path: Any, overrides: list[str], results: dict[str, Any], **settings: Any) -> dict[str, Any]:
+    """Write a benchmark script's ``results`` to ``path`` as JSON beside what they were measured with (torch
+    version, threads, whether bf16 is native, the Hydra overrides and the script's ``settings``); returns the info."""
+    import json
+    from pathlib import Path
+
+    from handpose.utils.hardware import cpu_has_native_bf16
+
+    info = {"torch": torch.__version__, "threads": torch.get_num_threads(), "native_bf16": cpu_has_native_bf16(),
+            "overrides": list(overrides), **settings}  # fmt: skip
+    Path(path).write_text(json.dumps({"info": info, "results": results}, indent=2))
+    return info
+
+
 def images_per_second(batch: int, step_ms: float) -> float:
     return batch / (step_ms / 1e3) if step_ms and step_ms > 0 else float("nan")
 
