@@ -128,7 +128,8 @@ def test_the_library_path_wherever_the_fast_one_does_not_apply():
     with torch.autocast("cpu", dtype=torch.float16):  # but not another autocast dtype
         out = conv(small)
         assert out.dtype == torch.float16 and type(out.grad_fn).__name__ != GEMM_NODE
-    assert type(conv.double()(small.double()).grad_fn).__name__ != GEMM_NODE  # nor float64 (fp32 and bf16 only)
+    assert type(conv.double()(small.double()).grad_fn).__name__ != GEMM_NODE  # nor float64
+    assert type(conv.bfloat16()(small.bfloat16()).grad_fn).__name__ != GEMM_NODE  # nor a bf16 model without autocast
     conv.float()
     conv.weight.requires_grad_(False)  # a frozen encoder (freeze_prior): no weight gradient to compute
     assert type(conv(small.requires_grad_()).grad_fn).__name__ != GEMM_NODE

@@ -114,8 +114,8 @@ class SmallMapConv2d(nn.Conv2d):
     max_positions: int = DEFAULT_MAX_POSITIONS
 
     def _gemm_dtype(self, x: Tensor) -> torch.dtype | None:
-        """The dtype this call computes in on the matrix-product path — fp32, or bf16 under the CPU's bf16 autocast
-        — or ``None`` where it takes the library's path."""
+        """The dtype this call computes in on the matrix-product path — fp32 (input and weight in fp32), or bf16 under
+        the CPU's bf16 autocast — or ``None`` where it takes the library's path."""
         if not (
             self.max_positions > 0
             and x.device.type == "cpu"
@@ -132,7 +132,7 @@ class SmallMapConv2d(nn.Conv2d):
         if torch.is_autocast_enabled("cpu"):
             dtype = torch.get_autocast_dtype("cpu")
             return dtype if dtype == torch.bfloat16 else None
-        return x.dtype if x.dtype == self.weight.dtype else None
+        return torch.float32 if x.dtype == self.weight.dtype == torch.float32 else None  # (a bf16 model: the library)
 
     def _conv_forward(self, input: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
         dtype = self._gemm_dtype(input)
