@@ -25,14 +25,15 @@ import os
 import statistics
 import sys
 import tempfile
-import time
+from functools import partial
 from pathlib import Path
 
 
 def _blocks(args: argparse.Namespace, overrides: list[str], cache_dir: str | None) -> dict[str, dict[str, float]]:
     import itertools
 
-    from handpose.bench.common import PlainLoop, build_stage, compose, cycle, datamodule
+    from handpose.bench.common import PlainLoop, build_stage, compose, cycle, datamodule, pass_ms
+    from handpose.bench.core import interleave
 
     results: dict[str, dict[str, float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -40,16 +41,8 @@ def _blocks(args: argparse.Namespace, overrides: list[str], cache_dir: str | Non
             cfg = compose([*overrides, f"data.batch_size={bs}"], output_dir=str(Path(tmp) / f"b{bs}"), cache_dir=cache_dir)
             batches = list(itertools.islice(cycle(datamodule(cfg).train_dataloader()), args.steps))
             loops = {p: PlainLoop(build_stage(cfg, "prior"), p) for p in ("32-true", "bf16-mixed")}
-            times: dict[str, list[float]] = {p: [] for p in loops}
-            order = list(loops)
-            for block in range(args.blocks + 1):  # block 0: warm-up, not timed
-                for p in order if block % 2 == 0 else order[::-1]:
-                    loops[p].module.train()
-                    start = time.perf_counter()
-                    for i, batch in enumerate(batches):
-                        loops[p].step(batch, i)
-                    if block:
-                        times[p].append((time.perf_counter() - start) * 1e3 / len(batches))
+            # block 0 a warm-up; the order alternates (fp32 bf16, bf16 fp32, ...)
+            times = interleave({k: partial(pass_ms, loop, batches) for k, loop in loops.items()}, args.blocks, warmup=1)
             for p, ts in times.items():
                 ms = statistics.median(ts)
                 results[f"{p}@{bs}"] = {"batch": bs, "precision": p, "ms_per_step": ms, "img_per_s": bs * 1e3 / ms,

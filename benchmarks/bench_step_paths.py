@@ -30,7 +30,7 @@ import os
 import statistics
 import sys
 import tempfile
-import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -39,27 +39,19 @@ PRECISIONS = ("bf16-mixed", "32-true")
 
 
 def _before(loop: Any, precision: str) -> None:
-    """Give ``loop`` the optimisers the stages built before: multi-tensor under bf16, torch's fused Adam in fp32."""
-    import torch
+    """Give ``loop`` the optimisers the stages built before: multi-tensor under bf16, torch's fused Adam in fp32
+    (with the layout guard), on the same parameters (:func:`handpose.bench.pieces._with_update`)."""
+    from handpose.bench.pieces import _with_update
 
-    from handpose.stages.base import match_layouts
-
-    rebuilt = []
-    for opt in loop.optimizers:
-        groups = [{k: v for k, v in g.items() if k not in ("fused", "foreach")} for g in opt.param_groups]
-        if precision == "32-true":
-            new = torch.optim.Adam(groups, fused=True)
-            new.register_step_pre_hook(match_layouts)
-        else:
-            new = torch.optim.Adam(groups, foreach=True)
-        rebuilt.append(new)
-    loop.optimizers = tuple(rebuilt)
+    update = "fused" if precision == "32-true" else "foreach"
+    loop.optimizers = tuple(_with_update(opt, update) for opt in loop.optimizers)
 
 
 def measure(args: argparse.Namespace, overrides: list[str], cache_dir: str | None) -> dict[str, Any]:
     import itertools
 
-    from handpose.bench.common import PlainLoop, build_stage, compose, cycle, datamodule
+    from handpose.bench.common import PlainLoop, build_stage, compose, cycle, datamodule, pass_ms
+    from handpose.bench.core import interleave
 
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -74,17 +66,8 @@ def measure(args: argparse.Namespace, overrides: list[str], cache_dir: str | Non
                     if paths == "before":
                         _before(loop, precision)
                     loops[f"{precision}/{paths}"] = loop
-            times: dict[str, list[float]] = {k: [] for k in loops}
-            order = list(loops)
-            for block in range(args.blocks + 1):  # block 0: warm-up, not timed
-                for key in order if block % 2 == 0 else order[::-1]:
-                    loop = loops[key]
-                    loop.module.train()
-                    start = time.perf_counter()
-                    for i, batch in enumerate(batches):
-                        loop.step(batch, i)
-                    if block:
-                        times[key].append((time.perf_counter() - start) * 1e3 / len(batches))
+            # block 0 a warm-up; the order rotates every block
+            times = interleave({k: partial(pass_ms, loop, batches) for k, loop in loops.items()}, args.blocks, warmup=1)
             entry: dict[str, Any] = {"blocks_ms": times, "ms_per_step": {k: statistics.median(v) for k, v in times.items()}}
             ratios = {}
             for precision in args.precisions:

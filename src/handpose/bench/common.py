@@ -244,6 +244,16 @@ def block_loader(batches: list[dict[str, Any]], steps: int) -> torch.utils.data.
     return torch.utils.data.DataLoader(ListDataset(items), batch_size=None, shuffle=False)
 
 
+def pass_ms(loop: PlainLoop, batches: list[dict[str, Any]]) -> float:
+    """Mean milliseconds a step of one pass of ``loop`` over ``batches`` (in training mode): one block of the
+    benchmark scripts' interleaved comparisons (:func:`handpose.bench.core.interleave`)."""
+    loop.module.train()
+    start = time.perf_counter()
+    for i, batch in enumerate(batches):
+        loop.step(batch, i)
+    return (time.perf_counter() - start) * 1e3 / len(batches)
+
+
 def plain_block(loop: PlainLoop, batches: list[dict[str, Any]], steps: int, skip: int = 1) -> list[float]:
     """``steps`` plain training steps on ``batches`` (cycled, through the same kind of ``DataLoader`` the Lightning
     side gets): the milliseconds between consecutive step starts, the first ``skip`` dropped (the measured steps
