@@ -45,6 +45,27 @@ def _pair(case, weights_cl, input_cl=None):
     return ref, fast[0], x
 
 
+def _with_float64_reference(ref, fast, x, xr, xf, g, rounded_to=None):
+    """``(name, fast path's gradient, library's gradient, float64 reference)`` for the input, the weight and any
+    bias: the independent reference is the same convolution in float64 through the library, on the operands rounded
+    to ``rounded_to`` first where given (what a bf16 computation starts from)."""
+
+    def exact(t):
+        return (t if rounded_to is None else t.to(rounded_to)).double()
+
+    ref64 = nn.Conv2d(
+        *[getattr(ref, a) for a in ("in_channels", "out_channels", "kernel_size", "stride", "padding", "dilation")],
+        bias=ref.bias is not None,
+    ).double()
+    ref64.load_state_dict({k: exact(v) for k, v in ref.state_dict().items()})
+    x64 = exact(x).requires_grad_()
+    ref64(x64).backward(g.double())
+    out = [("input", xf.grad, xr.grad, x64.grad), ("weight", fast.weight.grad, ref.weight.grad, ref64.weight.grad)]
+    if ref.bias is not None:
+        out.append(("bias", fast.bias.grad, ref.bias.grad, ref64.bias.grad))
+    return out
+
+
 @pytest.mark.parametrize("layouts", LAYOUTS, ids=lambda t: f"weights{'_cl' if t[0] else ''}-input{'_cl' if t[1] else ''}")
 @pytest.mark.parametrize("case", CASES)
 def test_the_gradients_are_the_library_convolutions(case, layouts):
@@ -56,18 +77,7 @@ def test_the_gradients_are_the_library_convolutions(case, layouts):
     g = torch.randn_like(yr)
     yr.backward(g)
     yf.backward(g)
-    # independent reference: the same convolution in float64 through the library
-    ref64 = nn.Conv2d(
-        *[getattr(ref, a) for a in ("in_channels", "out_channels", "kernel_size", "stride", "padding", "dilation")],
-        bias=ref.bias is not None,
-    ).double()
-    ref64.load_state_dict({k: v.double() for k, v in ref.state_dict().items()})
-    x64 = x.double().requires_grad_()
-    ref64(x64).backward(g.double())
-    for name, got, lib, exact in [
-        ("input", xf.grad, xr.grad, x64.grad),
-        ("weight", fast.weight.grad, ref.weight.grad, ref64.weight.grad),
-    ] + ([("bias", fast.bias.grad, ref.bias.grad, ref64.bias.grad)] if ref.bias is not None else []):
+    for name, got, lib, exact in _with_float64_reference(ref, fast, x, xr, xf, g):
         scale = exact.abs().max().item()
         assert (got.double() - exact).abs().max().item() <= 1e-5 * scale, name
         assert (got - lib).abs().max().item() <= 1e-5 * scale, name
@@ -94,17 +104,7 @@ def test_under_bf16_autocast_the_gradients_are_the_library_convolutions_to_bf16_
     yr.backward(g)
     yf.backward(g)
     assert fast.weight.grad.dtype == torch.float32  # the parameter's gradient, through autocast's cast
-    ref64 = nn.Conv2d(
-        *[getattr(ref, a) for a in ("in_channels", "out_channels", "kernel_size", "stride", "padding", "dilation")],
-        bias=ref.bias is not None,
-    ).double()
-    ref64.load_state_dict({k: v.to(torch.bfloat16).double() for k, v in ref.state_dict().items()})
-    x64 = x.to(torch.bfloat16).double().requires_grad_()
-    ref64(x64).backward(g.double())
-    pairs = [("input", xf.grad, xr.grad, x64.grad), ("weight", fast.weight.grad, ref.weight.grad, ref64.weight.grad)]
-    if ref.bias is not None:
-        pairs.append(("bias", fast.bias.grad, ref.bias.grad, ref64.bias.grad))
-    for name, got, lib, exact in pairs:
+    for name, got, lib, exact in _with_float64_reference(ref, fast, x, xr, xf, g, rounded_to=torch.bfloat16):
         scale = exact.abs().max().item()
         err, lib_err = (got.double() - exact).abs().max().item(), (lib.double() - exact).abs().max().item()
         assert err <= 2e-2 * scale, name  # bf16 has 8 significant bits
