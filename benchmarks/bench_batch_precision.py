@@ -1,14 +1,14 @@
 """Training throughput of stage I by batch size and precision, side by side: ``python benchmarks/bench_batch_precision.py``.
 
-Does a larger batch let bf16 autocast pay off where the default's batch of 32 64-px crops is too small to? For each
-batch size (``--batches``, default 32, 64, 128) the script builds the default configuration's stage-I module twice
-from the same seed — one trained in fp32, one under bf16 autocast (``handpose.bench.common.PlainLoop``: the stage's
-own forward, losses and Adam, no Trainer) — takes real training batches of that size from the run's data module
-(rendered into the cache on first use), and times the two in interleaved blocks whose order alternates
-(fp32 bf16, bf16 fp32, ...), after one warm-up block each. It prints, per batch size and precision, the median step
-time over the blocks and the images a second, and the ratio of each to fp32 at batch 32 (the default) and to fp32 at
-the same batch size. No EPE: a larger batch takes fewer, larger steps per epoch, so what it does to the error
-needs training runs (``python -m handpose.train data.batch_size=B``), not this script.
+Does a larger batch let bf16 autocast pay off where a batch of 32 64-px crops is too small to? For each batch size
+(``--batches``, default 32, 64, 128) the script builds the default configuration's stage-I module twice from the same
+seed — one trained in fp32, one under bf16 autocast (``handpose.bench.common.PlainLoop``: the stage's own forward,
+losses and Adam, no Trainer) — takes real training batches of that size from the run's data module (rendered into the
+cache on first use), and times the two in interleaved blocks whose order alternates (fp32 bf16, bf16 fp32, ...),
+after one warm-up block each. It prints, per batch size and precision, the median step time over the blocks and the
+images a second, and the ratio of each to fp32 at batch 32 (the default until 2026-12-24; 64 since) and to fp32 at
+the same batch size. No EPE: a larger batch takes fewer, larger steps per epoch, so what it does to the error needs
+training runs (``python -m handpose.train data.batch_size=B``), not this script.
 
     python benchmarks/bench_batch_precision.py                       # batches 32, 64, 128; 6 blocks of 6 steps
     python benchmarks/bench_batch_precision.py --batches 32,64 --blocks 4 --steps 4

@@ -122,10 +122,10 @@ def test_config_follows_stage_one_budget_and_leaves_default_pipeline_alone(overr
 def test_experiment_runs_the_control_only(tmp_path):
     cfg = compose_train(["+experiment=direct_regression"], output_dir=str(tmp_path))
     assert list(cfg.stages) == ["direct"] and cfg.task_name == "direct_regression"
-    assert cfg.stage.direct.module.lr == pytest.approx(1e-3) and cfg.stage.direct.module.scheduler == "cosine"
-    assert cfg.stage.direct.trainer.max_epochs == 14
+    assert cfg.stage.direct.module.lr == pytest.approx(1.41e-3) and cfg.stage.direct.module.scheduler == "cosine"
+    assert cfg.stage.direct.trainer.max_epochs == 20
     own = compose_train(["+experiment=direct_regression", "stage.direct.trainer={max_epochs: 3}"], str(tmp_path))
-    assert own.stage.direct.trainer.max_epochs == 3 and own.stage.prior.trainer.max_epochs == 14
+    assert own.stage.direct.trainer.max_epochs == 3 and own.stage.prior.trainer.max_epochs == 20
 
 
 def test_one_command_trains_tests_and_checkpoints(tmp_path, cache_dir):

@@ -73,7 +73,7 @@ def test_table_rows_use_the_paper_rules_and_budgets_scale_them(tmp_path):
         assert cfg.stage.generator.module.lr == 1e-4 and cfg.stage.adversarial.select == "last"
         assert cfg.model.deformation == "fc" and cfg.model.deformation_options.feature_reduce is None
         assert cfg.model.rotation == "6d" and cfg.stage.generator.module.rotation == "6d"
-    assert cpu.model.backbone == "resnet18" and cpu.stage.prior.trainer.max_epochs == 14
+    assert cpu.model.backbone == "resnet18" and cpu.stage.prior.trainer.max_epochs == 20
     assert cpu.hand_model.source == "embedded" and cpu.data.image_size == 64
     assert paper.model.backbone == "resnet50" and paper.stage.adversarial.trainer.max_epochs == 100
     assert paper.hand_model.source == "mano" and paper.data.image_size == 224 and paper.trainer.accelerator == "gpu"

@@ -1,11 +1,14 @@
 # @package _global_
-# budget=cpu_10_4_4: the CPU default as it was split until 2026-12-23, 10 + 4 + 4 epochs (now 14 + 2 + 2, the same
-# minutes). The committed tables of docs/results and the three-seed tables of docs/benchmark.md dated before that
-# were measured at this split; this budget reproduces them:
+# budget=cpu_10_4_4: the CPU default as it was split until 2026-12-23, 10 + 4 + 4 epochs of batches of 32 (then
+# 14 + 2 + 2, the same minutes: budget=cpu_b32). The committed tables of docs/results and the three-seed tables of
+# docs/benchmark.md dated before that were measured at this split; this budget reproduces them:
 #   python -m handpose.train budget=cpu_10_4_4
 #   bash benchmarks/run_tables.sh budget=cpu_10_4_4
+data:
+  batch_size: 32   # as measured (the default's batch until 2026-12-24; budget=cpu_b32)
 stage:
   prior:
+    module: {lr: 1.0e-3}
     trainer: {max_epochs: 10}
   generator:
     trainer: {max_epochs: 4}

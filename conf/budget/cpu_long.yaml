@@ -1,12 +1,15 @@
 # @package _global_
-# budget=cpu_long: the embedded default with 30 epochs of stage I (30 + 4 + 4), about 35 minutes on a 2-core
-# CPU. Stage I underfits 10 epochs (its training error equals its validation error and still falls; the default has 14);
+# budget=cpu_long: the embedded default of 2026-12-23 with 30 epochs of stage I (30 + 4 + 4, batches of 32), about 35
+# minutes on a 2-core CPU. Stage I underfits 10 epochs (its training error equals its validation error and still falls);
 # at 30 it reaches 0.40 x the mean-pose baseline on the control labels (27.4 mm, one seed, against 36.0 ± 0.9 mm at
 # 10 epochs over three; docs/benchmark.md), where the annotation convention costs the prior enough to be corrected.
 #   python -m handpose.train budget=cpu_long
 # Stages II and III keep the 4 + 4 epochs every cpu_long figure of docs/benchmark.md was measured with.
+data:
+  batch_size: 32   # as measured (the default's batch until 2026-12-24; budget=cpu_b32)
 stage:
   prior:
+    module: {lr: 1.0e-3}
     trainer: {max_epochs: 30}
   generator:
     trainer: {max_epochs: 4}

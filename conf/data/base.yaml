@@ -21,7 +21,7 @@ augment:
   color_jitter: [0.3, 0.3, 0.3, 0.03]
   blur_prob: 0.1
   noise_std: 0.0
-batch_size: 32
+batch_size: 64   # the paper gives none; 64 feeds bf16's matrix units at 64 px crops (docs/performance.md)
 eval_batch_size: 64
 # Data-loader workers chosen for the machine: 0 (load in the training process) with <= 2 usable cores, else
 # min(4, cores // 2) (handpose.utils.hardware). Set a number to choose.

@@ -44,7 +44,7 @@ module:
   max_bad_steps: 10
 # Its own trainer settings: manual optimisation rejects Trainer-level clipping and accumulation.
 trainer:
-  max_epochs: 2   # departure: the paper trains 100 epochs (paper_resnet50 does); the CPU default splits 14 + 2 + 2
+  max_epochs: 2   # departure: the paper trains 100 epochs (paper_resnet50 does); the CPU default splits 20 + 2 + 2
   gradient_clip_val: null
   accumulate_grad_batches: 1
 max_batches: null

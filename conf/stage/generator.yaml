@@ -33,7 +33,7 @@ module:
   deformation_frame: ${model.deformation_frame}
 # Overrides merged onto the trainer config for this stage.
 trainer:
-  max_epochs: 2   # departure: the paper trains 100 epochs (paper_resnet50 does); the CPU default splits 14 + 2 + 2
+  max_epochs: 2   # departure: the paper trains 100 epochs (paper_resnet50 does); the CPU default splits 20 + 2 + 2
 monitor: val/epe
 max_batches: null
 # Checkpoint tested and handed to the next stage: best (lowest `monitor`; departure, steadier on a short CPU budget)

@@ -13,7 +13,9 @@ module:
   lambda_proj: ${loss.lambda_proj}
   lambda_len: ${loss.lambda_len}
   lambda_dir: ${loss.lambda_dir}
-  lr: 1.0e-3           # the paper: Adam 1e-3 in stage I
+  # departure: the paper's Adam 1e-3 (rules=paper sets it), given for a batch it does not state; the CPU default's
+  # batch of 64 takes it times sqrt(2) (the square-root rule for Adam, from the batch of 32 it was tuned at)
+  lr: 1.41e-3
   weight_decay: 0.0
   scheduler: cosine   # departure: the paper keeps the LR fixed (scheduler: none, as paper_* set)
   warmup_epochs: 0.0   # epochs of linear LR warm-up before the cosine (which then steps per batch)
@@ -28,11 +30,11 @@ module:
   lambda_readout: ${loss.lambda_readout}
 # Overrides merged onto the trainer config for this stage.
 trainer:
-  # departure: the paper trains 100 epochs (paper_resnet50 does). Of the CPU default's 18 epochs stage I gets 14
-  # (then 2 + 2): the prior underfits and learns faster at its 1e-3 than the later stages at 1e-4; in the same time
-  # as 10 + 4 + 4 the final stage ends 1.2 mm lower over three seeds (docs/benchmark.md; budget=cpu_10_4_4: the old
-  # split).
-  max_epochs: 14
+  # departure: the paper trains 100 epochs (paper_resnet50 does). The CPU default gives stage I 20 epochs of batches
+  # of 64 (then 2 + 2): the prior underfits and learns faster at its rate than the later stages at 1e-4. 14 + 2 + 2
+  # epochs of batches of 32 took about as long (budget=cpu_b32); in bf16, a batch of 64 trains 1.4 x as many images
+  # a second, and the 20 epochs end lower in every stage over three seeds (docs/benchmark.md).
+  max_epochs: 20
 # Metric that selects this stage's best checkpoint (lower is better).
 monitor: val/epe
 max_batches: null
