@@ -47,17 +47,18 @@ def test_the_synthetic_default_crops_tighter_than_the_real_datasets(tmp_path):
         assert compose_train([f"data={data}"], output_dir=str(tmp_path)).data.scale_factor == 2.2, data
 
 
-@pytest.mark.parametrize(
-    ("budget", "epochs", "batch"), [("cpu_long", [30, 4, 4], 32), ("cpu_10_4_4", [10, 4, 4], 32), ("cpu_b32", [14, 2, 2], 32)]
-)
-def test_cpu_budgets_change_only_the_stages_epochs_and_the_batch(tmp_path, budget, epochs, batch):
+CPU_BUDGETS = [("cpu_long", [30, 4, 4]), ("cpu_10_4_4", [10, 4, 4]), ("cpu_b32", [14, 2, 2])]
+
+
+@pytest.mark.parametrize(("budget", "epochs"), CPU_BUDGETS)
+def test_cpu_budgets_change_only_the_stages_epochs_and_the_batch(tmp_path, budget, epochs):
     """The older CPU sizes differ from the default only in epochs, the batch and stage I's rate (square-root rule)."""
     default, other = (compose_train(o, output_dir=str(tmp_path)) for o in ([], [f"budget={budget}"]))
     stages = ("prior", "generator", "adversarial")
     assert [default.stage[s].trainer.max_epochs for s in stages] == [20, 2, 2]
     assert default.data.batch_size == 64 and default.stage.prior.module.lr == pytest.approx(1.41e-3)
     assert [other.stage[s].trainer.max_epochs for s in stages] == epochs
-    assert other.data.batch_size == batch and other.stage.prior.module.lr == pytest.approx(1e-3)
+    assert other.data.batch_size == 32 and other.stage.prior.module.lr == pytest.approx(1e-3)
     assert other.stage.direct.trainer.max_epochs == epochs[0]  # the direct-regression control follows stage I's budget
     assert other.stage.direct.module.lr == pytest.approx(1e-3)  # ... and its rate
     raw_default, raw_other = (OmegaConf.to_container(c, resolve=False) for c in (default, other))
