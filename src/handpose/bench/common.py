@@ -371,9 +371,9 @@ def lightning_block(
     return timer.intervals_ms(skip)
 
 
-def write_script_json(path: Any, overrides: list[str], results: dict[str, Any], **settings: Any) -> dict[str, Any]:
+def write_script_json(path: Any, overrides: list[str], results: dict[str, Any], **settings: Any) -> None:
     """Write a benchmark script's ``results`` to ``path`` as JSON beside what they were measured with (torch
-    version, threads, whether bf16 is native, the Hydra overrides and the script's ``settings``); returns the info."""
+    version, threads, whether bf16 is native, the Hydra overrides and the script's ``settings``)."""
     import json
     from pathlib import Path
 
@@ -382,7 +382,6 @@ def write_script_json(path: Any, overrides: list[str], results: dict[str, Any], 
     info = {"torch": torch.__version__, "threads": torch.get_num_threads(), "native_bf16": cpu_has_native_bf16(),
             "overrides": list(overrides), **settings}  # fmt: skip
     Path(path).write_text(json.dumps({"info": info, "results": results}, indent=2))
-    return info
 
 
 def images_per_second(batch: int, step_ms: float) -> float:
