@@ -40,11 +40,11 @@ PRECISIONS = ("bf16-mixed", "32-true")
 
 def _before(loop: Any, precision: str) -> None:
     """Give ``loop`` the optimisers the stages built before: multi-tensor under bf16, torch's fused Adam in fp32
-    (with the layout guard), on the same parameters (:func:`handpose.bench.pieces._with_update`)."""
-    from handpose.bench.pieces import _with_update
+    (with the layout guard), on the same parameters (:func:`handpose.bench.pieces.with_update`)."""
+    from handpose.bench.pieces import with_update
 
     update = "fused" if precision == "32-true" else "foreach"
-    loop.optimizers = tuple(_with_update(opt, update) for opt in loop.optimizers)
+    loop.optimizers = tuple(with_update(opt, update) for opt in loop.optimizers)
 
 
 def measure(args: argparse.Namespace, overrides: list[str], cache_dir: str | None) -> dict[str, Any]:

@@ -4,6 +4,7 @@ test-only sets, the inspect command, and bad input at the DataModule level."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -148,10 +149,8 @@ def _training_samples(dm, epochs=2):
     return [ds.sample(i, sample_rng(7, e, i)) for e in range(epochs) for i in range(len(ds))]
 
 
-def test_decoded_image_cache_gives_the_same_samples_and_reads_each_file_once(fixture_roots, tmp_path):
+def test_decoded_image_cache_is_filled_at_setup_and_gives_the_same_samples(fixture_roots, tmp_path):
     import shutil
-
-    import torch
 
     from handpose.data.datamodule import HandDataModule
 
@@ -161,22 +160,42 @@ def test_decoded_image_cache_gives_the_same_samples_and_reads_each_file_once(fix
     plain = HandDataModule(**kw, image_cache_mb=0)
     cached = HandDataModule(**kw, image_cache_mb=64)
     plain.setup("fit"), cached.setup("fit")
+    # setup decoded the whole split (in threads) before any sample was asked for
+    cache = cached.datasets["train"].load_image
+    paths = {r.image_path for r in cached.datasets["train"].records}
+    assert len(paths) > 1 and cache.enabled and set(cache.images) == paths
+    assert cache.nbytes == sum(image.nbytes for image in cache.images.values())
+    assert all(not image.flags.writeable for image in cache.images.values())
+    assert plain.datasets["train"].load_image.images == {}
     reference = _training_samples(plain)
+    # With the images gone from disk the cached split still gives every sample, the same bit for bit; the
+    # uncached one fails.
+    from handpose.data.record import DatasetError
+
+    shutil.rmtree(root / "images")
     got = _training_samples(cached)
     assert len(reference) > 0
     assert_same_samples(got, reference)
-    cache = cached.datasets["train"].load_image
-    paths = {r.image_path for r in cached.datasets["train"].records}
-    assert cache.enabled and set(cache.images) == paths
-    assert all(not image.flags.writeable for image in cache.images.values())
-    # Every file was read once: with the images gone from disk the cached split still loads, the uncached one fails.
-    from handpose.data.record import DatasetError
-    from handpose.data.sampler import sample_rng
-
-    shutil.rmtree(root / "images")
-    assert torch.equal(cached.datasets["train"].sample(0, sample_rng(7, 0, 0))["image"], reference[0]["image"])
     with pytest.raises(DatasetError, match="does not exist"):
         plain.datasets["train"][0]
+
+
+def test_decoded_image_cache_preload_names_a_corrupt_file_at_setup(fixture_roots, tmp_path):
+    import shutil
+
+    from handpose.data.datamodule import HandDataModule
+    from handpose.data.record import DatasetError
+
+    root = tmp_path / "stb"
+    shutil.copytree(fixture_roots["stb"], root)
+    dm = HandDataModule(name="stb", root=str(root), val_split=None, test_split=None, num_workers=0, image_cache_mb=64)
+    records = dm._main_records("train")
+    bad = records[len(records) // 2].image_path  # not the first image (which decides whether the split fits)
+    assert bad != records[0].image_path
+    Path(bad).write_bytes(b"not a png")
+    # the reader finds the file; decoding it at setup, before any training step, names it
+    with pytest.raises(DatasetError, match=re.escape(repr(bad)) + " could not be decoded"):
+        dm.setup("fit")
 
 
 def test_decoded_image_cache_stays_off_when_the_split_does_not_fit(fixture_roots, tmp_path):

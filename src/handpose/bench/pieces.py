@@ -474,7 +474,7 @@ ADAM_UPDATES = {
 }
 
 
-def _with_update(opt: torch.optim.Optimizer, update: str) -> torch.optim.Optimizer:
+def with_update(opt: torch.optim.Optimizer, update: str) -> torch.optim.Optimizer:
     """A copy of ``opt`` on the same parameters with its state, its update set to ``update`` (:data:`ADAM_UPDATES`),
     and the layout guard of :func:`handpose.stages.base.adam` where it is fused."""
     from handpose.stages.base import _MemoryOrderAdam, match_layouts
@@ -497,7 +497,7 @@ def run_adam(ctx: Context, stage: str) -> list[dict[str, Any]]:
     loop = common.PlainLoop(module, common.precision_of(cfg, stage))
     loop.step(batches[0])  # gradients and optimiser state, as after a first step
     steps = [int(module.hparams.n_critic) if i else 1 for i in range(len(loop.optimizers))]  # stage III: n_critic
-    sides = {name: [_with_update(o, name) for o in loop.optimizers] for name in ADAM_UPDATES}
+    sides = {name: [with_update(o, name) for o in loop.optimizers] for name in ADAM_UPDATES}
 
     def stepper(opts: list[torch.optim.Optimizer]) -> Any:
         return lambda: [o.step() for o, n in zip(opts, steps) for _ in range(n)]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Mapping
 from typing import Any
 
@@ -103,7 +104,9 @@ class HandDataModule(L.LightningDataModule):
         seed: fixes the training order and augmentation per epoch (:mod:`handpose.data.sampler`); ``None`` takes
             torch's initial seed (the run's ``seed`` after ``seed_everything``).
         image_cache_mb: keep a split's decoded images in memory when they all fit in this many MiB, per loader
-            process (:class:`~handpose.data.image_io.DecodedImages`); 0 reads every image from disk every time.
+            process (:class:`~handpose.data.image_io.DecodedImages`), decoded in ``setup`` (one thread per usable
+            core, before the first step; loader workers forked afterwards share them); 0 reads every image from disk
+            every time.
     """
 
     def __init__(
@@ -227,6 +230,22 @@ class HandDataModule(L.LightningDataModule):
                 dataset = ConcatDataset(parts)
             self.datasets[role] = dataset
             log.info("%s: %s/%s → %d samples", role, hp.name, split, len(dataset))
+            if cache:
+                self._preload(role, dataset)
+
+    def _preload(self, role: str, dataset: Dataset) -> None:
+        """Decode the split's images into their caches now, in one thread per usable core, where they fit
+        (:meth:`~handpose.data.image_io.DecodedImages.preload`); ``data.image_cache_mb=0`` reads them in the steps."""
+        from handpose.utils.hardware import usable_cores
+
+        parts = dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]
+        start = time.perf_counter()
+        kept = [p.load_image.preload(threads=usable_cores()) for p in parts]
+        caches = [p.load_image for p, k in zip(parts, kept) if k]
+        if caches:
+            log.info("%s: %d decoded images (%.0f MiB) kept in memory in %.1f s", role,
+                     sum(len(c.images) for c in caches), sum(c.nbytes for c in caches) / 2**20,
+                     time.perf_counter() - start)  # fmt: skip
 
     # -- loaders -------------------------------------------------------------------------------------------------
     def _loader(self, role: str, shuffle: bool) -> DataLoader:

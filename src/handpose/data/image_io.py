@@ -9,6 +9,7 @@ decodes with only a warning (the missing rows come out grey).
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -77,11 +78,17 @@ class DecodedImages:
     of distinct paths); a split whose estimate exceeds the budget is read from disk every time, as without a cache
     (a partial cache on randomly ordered reads would hold memory for few hits). Kept images are read-only: a
     pipeline that wrote into its input would raise instead of changing later epochs. The budget is per process: each
-    data-loader worker fills its own copy.
+    data-loader worker fills its own copy, except that workers forked after :meth:`preload` share the parent's.
+
+    :meth:`preload` decodes the whole split at once, in threads (OpenCV releases the GIL while it decodes), before
+    training starts (:class:`~handpose.data.datamodule.HandDataModule` calls it in ``setup``): every training step
+    then finds its images decoded, the first epoch's included, and a missing or corrupt file stops the run before
+    its first step instead of part-way through an epoch.
     """
 
     def __init__(self, paths: list[str], budget_bytes: int) -> None:
-        self.distinct = len(set(paths))
+        self.paths = list(dict.fromkeys(paths))
+        self.distinct = len(self.paths)
         self.budget = int(budget_bytes)
         self.enabled: bool | None = None if self.budget > 0 else False  # None: decided at the first read
         self.images: dict[str, np.ndarray] = {}
@@ -91,7 +98,10 @@ class DecodedImages:
         image = self.images.get(path)
         if image is not None:
             return image
-        image = load_image(path)
+        return self._keep(path, load_image(path))
+
+    def _keep(self, path: str, image: np.ndarray) -> np.ndarray:
+        """``image`` (decoded from ``path``), kept read-only in the cache when it is on and there is room."""
         if self.enabled is None:
             self.enabled = image.nbytes * self.distinct <= self.budget
         if self.enabled and self.nbytes + image.nbytes <= self.budget:
@@ -99,6 +109,21 @@ class DecodedImages:
             self.images[path] = image
             self.nbytes += image.nbytes
         return image
+
+    def preload(self, threads: int = 1) -> bool:
+        """Decode every image of the split into the cache now, ``threads`` at a time, when the split fits the budget
+        (the same estimate as a first read); returns whether the cache now holds them all. A file that cannot be
+        read raises :class:`~handpose.data.record.DatasetError` naming it, as a read in a training step would."""
+        todo = [p for p in self.paths if p not in self.images]
+        if self.enabled is False or not todo:
+            return bool(self.enabled) and not todo
+        self(todo[0])  # decides ``enabled`` from the first image's size
+        if not self.enabled:
+            return False
+        with ThreadPoolExecutor(max_workers=max(1, int(threads))) as pool:  # threads decode, this one keeps
+            for path, image in zip(todo[1:], pool.map(load_image, todo[1:])):
+                self._keep(path, image)
+        return all(p in self.images for p in todo)
 
     def __getstate__(self) -> dict:
         # A copy sent to a spawned worker (or pickled with the dataset) starts empty; fork shares the parent's.
