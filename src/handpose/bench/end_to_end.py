@@ -45,7 +45,7 @@ def train_run_steps(ctx: Context, stage: str, steps: int, tag: str) -> list[floa
 def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
     cfg = common.ctx_config(ctx)
     steps = ctx.pick(4, 12, 24)
-    repeats = ctx.pick(1, 3, 6)  # one repeat's ratio varies by 10-30 % on a shared 2-vCPU host
+    repeats = ctx.pick(1, 2, 6)  # --full: six, as one repeat's ratio varies by 10-30 % on a shared 2-vCPU host
     batches = common.training_batches(ctx, cfg, ctx.pick(4, 8, 8))
     bs = common.batch_size(batches[0])
     precision = common.precision_of(cfg, stage)
