@@ -3,7 +3,7 @@
 Groups (one module each): :mod:`~handpose.bench.framework` (Lightning vs a plain loop), :mod:`~handpose.bench.precision`
 (bf16/fp32, channels-last, ``torch.compile``, with EPE), :mod:`~handpose.bench.data` (sample pipeline vs
 torchvision v2, loader workers, data wait), :mod:`~handpose.bench.end_to_end` (``handpose.train.run`` vs the plain
-loop), :mod:`~handpose.bench.limit` (encoder GFLOP/s vs matmul peaks), :mod:`~handpose.bench.pieces` (GCN vs PyG,
+loop), :mod:`~handpose.bench.limit` (encoder GFLOP/s vs dense-kernel peaks), :mod:`~handpose.bench.pieces` (GCN vs PyG,
 hand model vs smplx, critic vs generator, renderer), :mod:`~handpose.bench.inference` (PyTorch vs ONNX Runtime vs
 MediaPipe), :mod:`~handpose.bench.memory` (peak RSS, checkpoint sizes) and :mod:`~handpose.bench.gpu` (the paper
 configuration on one GPU, ``--gpu``). :mod:`~handpose.bench.core` has the timing and the figure record,
