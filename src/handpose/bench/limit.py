@@ -8,8 +8,8 @@ run: a square ``torch.matmul`` (``2·n³`` FLOPs; on the CPU it runs in MKL) and
 run by oneDNN, the library the encoder's convolutions run in. Both are needed: MKL takes its AVX2 code on AMD CPUs,
 so on a Zen 5 EPYC the fp32 matmul reaches 140-165 GFLOP/s while oneDNN's fp32 GEMM reaches 330-450, and a matmul
 alone would put the fp32 encoder above "the peak". Where bf16 is emulated (a CPU without AMX or AVX-512 BF16: a
-2048² bf16 matmul takes about a minute there), the bf16 kernels are 512² and 256 channels instead, and its figures
-say so.
+2048² bf16 matmul takes about a minute there), the bf16 kernels are 512² and ``n/8`` channels instead, and its
+figures say so.
 """
 
 from __future__ import annotations
@@ -60,15 +60,16 @@ def run_limit(ctx: Context) -> list[dict[str, Any]]:
         for dt, m in sizes.items()
     }
     cl = torch.channels_last
+    channels = {torch.bfloat16: n // 8 if emulated else n // 2, torch.float32: n // 2}
     convs = {  # a 1 x 1 convolution = one GEMM (4096 x c x c) in oneDNN
-        dt: (torch.randn(1, m // 2, 64, 64, device=device, dtype=dt).contiguous(memory_format=cl),
-             torch.randn(m // 2, m // 2, 1, 1, device=device, dtype=dt).contiguous(memory_format=cl))
-        for dt, m in sizes.items()
+        dt: (torch.randn(1, c, 64, 64, device=device, dtype=dt).contiguous(memory_format=cl),
+             torch.randn(c, c, 1, 1, device=device, dtype=dt).contiguous(memory_format=cl))
+        for dt, c in channels.items()
     }  # fmt: skip
     steps = {"bf16": encoder_step(encoder, image, torch.bfloat16), "fp32": encoder_step(encoder, image, None)}
     flops = {k: count_flops(f) for k, f in steps.items()}
     mm_flops = {dt: 2.0 * m**3 for dt, m in sizes.items()}
-    conv_flops = {dt: 2.0 * 64 * 64 * (m // 2) ** 2 for dt, m in sizes.items()}
+    conv_flops = {dt: 2.0 * 64 * 64 * c**2 for dt, c in channels.items()}
     conv2d = torch.nn.functional.conv2d
     fns = {
         "encoder_bf16": steps["bf16"],
@@ -98,16 +99,14 @@ def run_limit(ctx: Context) -> list[dict[str, Any]]:
 
     enc_bf16 = s("encoder_bf16", f"{backbone} fwd+bwd, bf16 autocast", flops["bf16"])
     enc_fp32 = s("encoder_fp32", f"{backbone} fwd+bwd, fp32", flops["fp32"])
-    nb = sizes[torch.bfloat16]
+    nb, cb, cf = sizes[torch.bfloat16], channels[torch.bfloat16], channels[torch.float32]
     matmul = {
         "bf16": s("matmul_bf16", f"torch.matmul {nb}×{nb} bf16", mm_flops[torch.bfloat16]),
         "fp32": s("matmul_fp32", f"torch.matmul {n}×{n} fp32", mm_flops[torch.float32]),
     }
     conv = {
-        "bf16": s(
-            "conv_bf16", f"1×1 conv2d, 64×64 map, {nb // 2} channels, bf16 (one GEMM)", conv_flops[torch.bfloat16]
-        ),
-        "fp32": s("conv_fp32", f"1×1 conv2d, 64×64 map, {n // 2} channels, fp32 (one GEMM)", conv_flops[torch.float32]),
+        "bf16": s("conv_bf16", f"1×1 conv2d, 64×64 map, {cb} channels, bf16 (one GEMM)", conv_flops[torch.bfloat16]),
+        "fp32": s("conv_fp32", f"1×1 conv2d, 64×64 map, {cf} channels, fp32 (one GEMM)", conv_flops[torch.float32]),
     }
     # a precision's peak: the faster of its two dense kernels, labelled as what it is
     peak_bf16, peak_fp32 = (max(matmul[p], conv[p], key=lambda x: x["value"]) for p in ("bf16", "fp32"))
@@ -117,8 +116,8 @@ def run_limit(ctx: Context) -> list[dict[str, Any]]:
         "image_size": size,
         "matmul_n": n,
         "matmul_n_bf16": nb,
-        "conv_channels": n // 2,
-        "conv_channels_bf16": nb // 2,
+        "conv_channels": cf,
+        "conv_channels_bf16": cb,
         "peak_kernel": {"bf16": peak_bf16["label"], "fp32": peak_fp32["label"]},
         "bf16_native": not emulated,
         "device": device.type,
@@ -129,7 +128,7 @@ def run_limit(ctx: Context) -> list[dict[str, Any]]:
         [
             (
                 f"bf16 is emulated on this CPU (no AMX or AVX-512 BF16): its peak is measured at {nb}² and "
-                f"{nb // 2} channels instead of {n}² and {n // 2}"
+                f"{cb} channels instead of {n}² and {cf}"
             )
         ]
         if emulated
