@@ -6,7 +6,7 @@ A precision's peak is the faster of two large dense kernels, timed interleaved w
 run: a square ``torch.matmul`` (``2·n³`` FLOPs; on the CPU it runs in MKL) and a 1 × 1 convolution over a
 64 × 64 map with ``n/2`` channels in and out, which is one GEMM of ``4096 × n/2 × n/2`` (``2·4096·(n/2)²`` FLOPs)
 run by oneDNN, the library the encoder's convolutions run in. Both are needed: MKL takes its AVX2 code on AMD CPUs,
-so on a Zen 5 EPYC the fp32 matmul reaches 140-165 GFLOP/s while oneDNN's fp32 GEMM reaches 330-450, and a matmul
+so on a Zen 5 EPYC the fp32 matmul reaches 105-170 GFLOP/s while oneDNN's fp32 GEMM reaches 330-390, and a matmul
 alone would put the fp32 encoder above "the peak". Where bf16 is emulated (a CPU without AMX or AVX-512 BF16: a
 2048² bf16 matmul takes about a minute there), the bf16 kernels are 512² and ``n/8`` channels instead, and its
 figures say so.
