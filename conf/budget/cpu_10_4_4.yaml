@@ -4,11 +4,11 @@
 # docs/benchmark.md dated before that were measured at this split; this budget reproduces them:
 #   python -m handpose.train budget=cpu_10_4_4
 #   bash benchmarks/run_tables.sh budget=cpu_10_4_4
-data:
-  batch_size: 32   # as measured (the default's batch until 2026-12-24; budget=cpu_b32)
+defaults:
+  - cpu_b32   # batches of 32 at stage I's Adam 1e-3, as measured (the default until 2026-12-24)
+  - _self_
 stage:
   prior:
-    module: {lr: 1.0e-3}
     trainer: {max_epochs: 10}
   generator:
     trainer: {max_epochs: 4}

@@ -5,11 +5,11 @@
 # 10 epochs over three; docs/benchmark.md), where the annotation convention costs the prior enough to be corrected.
 #   python -m handpose.train budget=cpu_long
 # Stages II and III keep the 4 + 4 epochs every cpu_long figure of docs/benchmark.md was measured with.
-data:
-  batch_size: 32   # as measured (the default's batch until 2026-12-24; budget=cpu_b32)
+defaults:
+  - cpu_b32   # batches of 32 at stage I's Adam 1e-3, as measured (the default until 2026-12-24)
+  - _self_
 stage:
   prior:
-    module: {lr: 1.0e-3}
     trainer: {max_epochs: 30}
   generator:
     trainer: {max_epochs: 4}
