@@ -87,8 +87,7 @@ class DecodedImages:
     """
 
     def __init__(self, paths: list[str], budget_bytes: int) -> None:
-        self.paths = list(dict.fromkeys(paths))
-        self.distinct = len(self.paths)
+        self.paths = list(dict.fromkeys(paths))  # distinct, in order
         self.budget = int(budget_bytes)
         self.enabled: bool | None = None if self.budget > 0 else False  # None: decided at the first read
         self.images: dict[str, np.ndarray] = {}
@@ -103,7 +102,7 @@ class DecodedImages:
     def _keep(self, path: str, image: np.ndarray) -> np.ndarray:
         """``image`` (decoded from ``path``), kept read-only in the cache when it is on and there is room."""
         if self.enabled is None:
-            self.enabled = image.nbytes * self.distinct <= self.budget
+            self.enabled = image.nbytes * len(self.paths) <= self.budget
         if self.enabled and self.nbytes + image.nbytes <= self.budget:
             image.flags.writeable = False
             self.images[path] = image
@@ -115,15 +114,13 @@ class DecodedImages:
         (the same estimate as a first read); returns whether the cache now holds them all. A file that cannot be
         read raises :class:`~handpose.data.record.DatasetError` naming it, as a read in a training step would."""
         todo = [p for p in self.paths if p not in self.images]
-        if self.enabled is False or not todo:
-            return bool(self.enabled) and not todo
-        self(todo[0])  # decides ``enabled`` from the first image's size
-        if not self.enabled:
-            return False
-        with ThreadPoolExecutor(max_workers=max(1, int(threads))) as pool:  # threads decode, this one keeps
-            for path, image in zip(todo[1:], pool.map(load_image, todo[1:])):
-                self._keep(path, image)
-        return all(p in self.images for p in todo)
+        if todo and self.enabled is not False:
+            self(todo[0])  # decides ``enabled`` from the first image's size
+        if todo and self.enabled:
+            with ThreadPoolExecutor(max_workers=max(1, int(threads))) as pool:  # threads decode, this one keeps
+                for path, image in zip(todo[1:], pool.map(load_image, todo[1:])):
+                    self._keep(path, image)
+        return bool(self.enabled) and all(p in self.images for p in self.paths)
 
     def __getstate__(self) -> dict:
         # A copy sent to a spawned worker (or pickled with the dataset) starts empty; fork shares the parent's.
