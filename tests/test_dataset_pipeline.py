@@ -130,7 +130,7 @@ def test_batched_fetch_equals_one_sample_at_a_time_across_a_mix(fixture_roots):
     want = [alone(parts[int(i >= n_stb)], i - n_stb * (i >= n_stb), sample_rng(7, e, i), i) for i, e in keys]
     val = dm.datasets["val"]
     got_val, want_val = val.__getitems__([1, 0]), [alone(val, 1, None, 1), alone(val, 0, None, 0)]
-    assert_same_samples(got + got_val, want + want_val)
+    assert_same_samples(list(got) + list(got_val), want + want_val)
     assert got[1]["index"] == 0 and got[0]["index"] == n - 1
     # the loader itself goes through __getitems__ and gives the collated per-key samples
     loader = dm.train_dataloader()

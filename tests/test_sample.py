@@ -16,6 +16,7 @@ from handpose.data.sample import (
     IMAGENET_MEAN,
     IMAGENET_STD,
     AugmentConfig,
+    SampleBatch,
     SampleBuilder,
     apply_affine,
     color_augment,
@@ -264,30 +265,48 @@ def test_color_augment_equals_the_plain_formulas_bit_for_bit(cfg: AugmentConfig)
         dataclasses.replace(STRONG, color_jitter=(0.6, 0.6, 0.6, 0.5), blur_prob=0.5, noise_std=0.05),
     ],
 )
-def test_finishing_a_batch_gives_each_sample_as_built_alone(cfg: AugmentConfig) -> None:
-    """The training loader finishes a batch's pixels at once (``SampleBuilder.finish``); every sample of it equals
-    the one ``SampleBuilder.__call__`` builds alone from the same draws, bit for bit, whatever its neighbours
-    (left and right hands, with and without 3D, different images and colour draws)."""
+def test_a_batch_gives_each_sample_as_built_alone(cfg: AugmentConfig) -> None:
+    """The training loader builds a batch at once (``SampleBuilder.batch``: the geometry in array operations, the
+    pixels finished as one stack); every sample of it equals the one ``SampleBuilder.__call__`` builds alone from
+    the same draws, bit for bit, whatever its neighbours (left and right hands, with and without 3D and K, own crop
+    points, different images and colour draws), and the batch is ``default_collate`` of those samples."""
     builder = SampleBuilder(image_size=48, augment=cfg)
     gen = np.random.default_rng(5)
     records = [make_record(K_SQUARE if i % 3 else K_ANISO, is_left=i % 2 == 1, seed=i, with3d=i != 4) for i in range(7)]
+    records[5] = dataclasses.replace(records[5], K=None)  # 2D only: rotated about its joints' box
+    records[6] = dataclasses.replace(records[6], crop2d=records[6].joints2d[:5] + 3.0)  # its own crop points
+    records[3] = dataclasses.replace(records[3], valid2d=np.arange(21) % 4 != 1)  # some joints not annotated
     images = [gen.integers(0, 256, size=(H, W, 3), dtype=np.uint8) for _ in records]
     images[2][:, :, 1:] = 0  # saturated reds: hues near 0 / 360, where a shift wraps
     rng = (lambda i: np.random.default_rng(100 + i)) if cfg.enabled else (lambda i: None)
     alone = [builder(r, im, rng(i)) for i, (r, im) in enumerate(zip(records, images))]
-    together = builder.finish([builder.build(r, im, rng(i)) for i, (r, im) in enumerate(zip(records, images))])
-    assert_same_samples(together, alone)
+    together = builder.batch(records, images, [rng(i) for i in range(len(records))])
+    assert_same_samples(list(SampleBatch(together)), alone)
+    assert_same_samples([together], [default_collate(alone)])
     # and a batch in another order gives the same samples in that order
-    order = [3, 0, 6, 1]
-    assert_same_samples(builder.finish([builder.build(records[i], images[i], rng(i)) for i in order]),
-                         [alone[i] for i in order])  # fmt: skip
+    order = [3, 0, 6, 1, 5]
+    assert_same_samples(list(SampleBatch(builder.batch([records[i] for i in order], [images[i] for i in order],
+                                                       [rng(i) for i in order]))),
+                        [alone[i] for i in order])  # fmt: skip
 
 
-def test_finishing_refuses_a_batch_of_augmented_and_plain_samples() -> None:
-    rec, img = make_record(), np.zeros((H, W, 3), np.uint8)
-    aug, plain = SampleBuilder(image_size=32, augment=AugmentConfig()), SampleBuilder(image_size=32)
-    with pytest.raises(ValueError, match="mixes augmented and plain"):
-        aug.finish([aug.build(rec, img, np.random.default_rng(0)), plain.build(rec, img)])
+def test_a_batch_names_the_sample_it_cannot_build() -> None:
+    """A record the builder cannot place stops the batch with an error that names that record's image."""
+    builder = SampleBuilder(image_size=32)
+    good, img = make_record(), np.zeros((H, W, 3), np.uint8)
+    lone = dataclasses.replace(make_record(), image_path="lone.png", valid2d=np.arange(21) == 0)
+    with pytest.raises(ValueError, match=r"lone\.png.*at least 2 valid 2D joints"):
+        builder.batch([good, lone], [img, img], [None, None])
+    away = dataclasses.replace(make_record(), image_path="away.png", joints2d=make_record().joints2d + 10 * W)
+    with pytest.raises(ValueError, match=r"away\.png.*entirely outside"):
+        builder.batch([away, good], [img, img], [None, None])
+    tilted = dataclasses.replace(
+        make_record(), image_path="tilted.png", K=K_SQUARE + np.array([[0, 0, 0], [0, 0, 0], [0.1, 0, 0]])
+    )
+    with pytest.raises(ValueError, match=r"last row must be \[0, 0, 1\].*tilted\.png"):
+        builder.batch([good, tilted], [img, img], [None, None])
+    with pytest.raises(ValueError, match="as many images and generators as records"):
+        builder.batch([good], [img, img], [None])
 
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.float32])

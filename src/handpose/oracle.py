@@ -98,7 +98,7 @@ def prior_outputs(module: Any, dataset: Any, batch_size: int = 100, precision: s
     try:
         for start in range(0, len(dataset), batch_size):
             indices = list(range(start, min(start + batch_size, len(dataset))))
-            batch = torch.utils.data.default_collate(dataset.samples(indices, [None] * len(indices)))
+            batch = dataset.batch(indices, [None] * len(indices))
             with autocast_for(precision, module.device.type):
                 prior = module.prior(module._image({"image": batch["image"].to(module.device)}))
             for k in keys:

@@ -134,11 +134,11 @@ def run_pipeline(ctx: Context) -> list[dict[str, Any]]:
 
     batch = max(1, int(cfg.data.batch_size))
 
-    def builder_side() -> float:  # as the training loader does it: built one by one, pixels finished per batch
+    def builder_side() -> float:  # as the training loader does it: a batch at a time
         t0 = time.perf_counter()
         for start in range(0, n, batch):
             idx = range(start, min(n, start + batch))
-            builder.finish([builder.build(records[i], images[i], sample_rng(0, 0, i)) for i in idx])
+            builder.batch([records[i] for i in idx], [images[i] for i in idx], [sample_rng(0, 0, i) for i in idx])
         return (time.perf_counter() - t0) * 1e3 / n
 
     def tv_side() -> float:
@@ -182,9 +182,9 @@ def run_pipeline(ctx: Context) -> list[dict[str, Any]]:
         "of 255 (interpolation and colour-space details differ)",
         "one torch thread, as in a data-loader worker; image decoding (the same for both) is not timed; the builder "
         "also computes M, M_inv, K_crop and the visibility flags",
-        f"the builder side runs as the training loader does: each sample built alone, the colour augmentation and "
-        f"normalisation of its pixels applied to batches of {batch} at once (SampleBuilder.finish); torchvision's "
-        "side one sample at a time",
+        f"the builder side runs as the training loader does: batches of {batch} built at once (SampleBuilder.batch: "
+        "the geometry in array operations, one warp per image, the pixels finished as one stack, the batch collated); "
+        "torchvision's side one sample at a time, not collated",
     ]
     return [
         figure(
@@ -218,6 +218,7 @@ def _loader_with(loader: Any, workers: int) -> Any:
         persistent_workers=False,
         pin_memory=loader.pin_memory,
         drop_last=loader.drop_last,
+        collate_fn=loader.collate_fn,
     )
 
 

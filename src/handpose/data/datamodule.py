@@ -16,7 +16,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSamp
 from handpose.data.image_io import DecodedImages
 from handpose.data.record import DatasetError, HandRecord
 from handpose.data.registry import read_records
-from handpose.data.sample import AugmentConfig, SampleBuilder
+from handpose.data.sample import AugmentConfig, SampleBatch, SampleBuilder, collate_samples
 from handpose.data.sampler import EpochSeededSampler, SeededSamples
 from handpose.data.synthetic import shared_render_pool
 
@@ -55,17 +55,19 @@ class HandDataset(Dataset):
     def __len__(self) -> int:
         return len(self.records)
 
-    def samples(self, indices: list[int], rngs: list[np.random.Generator | None]) -> list[dict[str, Any]]:
-        """Samples ``indices``, each built with its generator (used only when this dataset augments); their pixels
-        are finished as one batch (:meth:`~handpose.data.sample.SampleBuilder.finish`), the same samples bit for
-        bit as one at a time."""
-        pending = []
-        for index, rng in zip(indices, rngs, strict=True):
-            record = self.records[index]
-            image = self.load_image(record.image_path)
-            pending.append(self.builder.build(record, image, rng if self.augment else None))
-            pending[-1].fields["index"] = index
-        return self.builder.finish(pending)
+    def batch(self, indices: list[int], rngs: list[np.random.Generator | None]) -> dict[str, Any]:
+        """The collated batch of samples ``indices``, each built with its generator (used only when this dataset
+        augments): :meth:`~handpose.data.sample.SampleBuilder.batch`, with an ``index`` tensor; the same samples
+        bit for bit as one at a time."""
+        records = [self.records[i] for i in indices]
+        images = [self.load_image(r.image_path) for r in records]
+        out = self.builder.batch(records, images, rngs if self.augment else [None] * len(records))
+        out["index"] = torch.tensor(indices, dtype=torch.int64)
+        return out
+
+    def samples(self, indices: list[int], rngs: list[np.random.Generator | None]) -> SampleBatch:
+        """Samples ``indices`` as a sequence (:class:`~handpose.data.sample.SampleBatch` of :meth:`batch`)."""
+        return SampleBatch(self.batch(list(indices), list(rngs)))
 
     def sample(self, index: int, rng: np.random.Generator | None) -> dict[str, Any]:
         """Sample ``index`` built with ``rng`` (used only when this dataset augments)."""
@@ -77,8 +79,9 @@ class HandDataset(Dataset):
     def __getitem__(self, index: int) -> dict[str, Any]:
         return self.sample(index, self._fresh_rng())
 
-    def __getitems__(self, indices: list[int]) -> list[dict[str, Any]]:
-        """The DataLoader's batched fetch: as ``[self[i] for i in indices]``, with the pixels finished at once."""
+    def __getitems__(self, indices: list[int]) -> SampleBatch:
+        """The DataLoader's batched fetch: as ``[self[i] for i in indices]``, built as one batch
+        (:func:`~handpose.data.sample.collate_samples` hands it on as it is)."""
         return self.samples(list(indices), [self._fresh_rng() for _ in indices])
 
 
@@ -268,6 +271,7 @@ class HandDataModule(L.LightningDataModule):
             persistent_workers=hp.num_workers > 0,
             pin_memory=hp.pin_memory,
             drop_last=role == "train" and len(dataset) > batch,
+            collate_fn=collate_samples,
         )
 
     def train_dataloader(self) -> DataLoader:

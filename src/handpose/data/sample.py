@@ -23,16 +23,18 @@ covers ``[i − 0.5, i + 0.5)``, an image of width W spans ``[−0.5, W − 0.5)
 Rotation sign: ``R_z(θ) = [[cos θ, −sin θ, 0], [sin θ, cos θ, 0], [0, 0, 1]]``; with the image y axis pointing
 down, a positive θ turns the picture clockwise on screen.
 
-Batches: ``SampleBuilder.build`` makes everything of a sample but its final pixels (every random draw included) and
-``SampleBuilder.finish`` applies the colour augmentation and the normalisation to a list of them at once, one
-vectorised pass per step over the stacked crops; each sample comes out bit for bit as ``SampleBuilder.__call__``
-(a batch of one) builds it alone. The data loaders fetch through it (``__getitems__``).
+Batches: ``SampleBuilder.batch`` builds a whole batch at once: each sample's random draws from its own generator,
+the geometry above for all samples in array operations, one ``cv2.warpAffine`` per image, and the colour
+augmentation and normalisation in one vectorised pass over the stacked crops; it returns the collated batch, each
+sample bit for bit as ``SampleBuilder.__call__`` (a batch of one) builds it alone. The datasets' ``__getitems__``
+hand it to the data loaders as a ``SampleBatch``, which ``collate_samples`` passes on without stacking again.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, TypeVar
 
@@ -97,22 +99,27 @@ class AugmentConfig:
 # --------------------------------------------------------------------------------------------------------------
 
 
-def rotation_z(theta: float) -> np.ndarray:
-    """``R_z(θ)``, ``(3, 3)`` float64, θ in radians (rotation about the camera's optical axis)."""
-    c, s = math.cos(theta), math.sin(theta)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+def rotation_z(theta: float | np.ndarray) -> np.ndarray:
+    """``R_z(θ)``, ``(..., 3, 3)`` float64 for θ of shape ``(...)`` in radians (rotation about the camera's
+    optical axis)."""
+    theta = np.asarray(theta, dtype=np.float64)
+    out = np.zeros(theta.shape + (3, 3))
+    c, s = np.cos(theta), np.sin(theta)
+    out[..., 0, 0], out[..., 0, 1], out[..., 1, 0], out[..., 1, 1], out[..., 2, 2] = c, -s, s, c, 1.0
+    return out
 
 
 def _to3x3(m: np.ndarray) -> np.ndarray:
-    out = np.empty((3, 3))  # filled, not np.vstack'ed: this runs several times per training sample
-    out[:2] = m
-    out[2] = (0.0, 0.0, 1.0)
+    """``(..., 2, 3)`` affine map(s) → ``(..., 3, 3)`` with the last row ``0 0 1``."""
+    out = np.empty(m.shape[:-2] + (3, 3))
+    out[..., :2, :] = m
+    out[..., 2, :] = (0.0, 0.0, 1.0)
     return out
 
 
 def compose_affine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``a ∘ b``: the ``(2, 3)`` affine that applies ``b`` first, then ``a``."""
-    return (_to3x3(a) @ _to3x3(b))[:2]
+    """``a ∘ b``: the ``(..., 2, 3)`` affine that applies ``b`` first, then ``a`` (batched alike)."""
+    return (_to3x3(a) @ _to3x3(b))[..., :2, :]
 
 
 def invert_affine(m: np.ndarray) -> np.ndarray:
@@ -181,31 +188,43 @@ def mirror_image(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image[:, ::-1])
 
 
-def rotation_about_principal_point(K: np.ndarray, theta: float) -> np.ndarray:
+def rotation_about_principal_point(
+    K: np.ndarray, theta: float | np.ndarray, names: Sequence[str] | None = None
+) -> np.ndarray:
     """Image map of rotating the camera by ``R_z(θ)`` about its optical axis: ``(K·R_z(θ)·K⁻¹)[:2]``, ``(2, 3)``.
 
-    ``K`` is a ``(3, 3)`` pinhole matrix (last row ``0 0 1``), θ in radians. For such a K the homography is exactly
-    affine and keeps the principal point fixed; with ``fx ≠ fy`` it is a rotation of the normalised coordinates.
+    ``K`` is a ``(3, 3)`` pinhole matrix (last row ``0 0 1``), θ in radians; batched alike, ``K (B, 3, 3)`` with
+    ``θ (B,)`` → ``(B, 2, 3)``, where ``names`` label the matrices in the error for a wrong last row. For such a K
+    the homography is exactly affine and keeps the principal point fixed; with ``fx ≠ fy`` it is a rotation of the
+    normalised coordinates.
     """
     K = np.asarray(K, dtype=np.float64)
-    k20, k21, k22 = (float(v) for v in K[2])  # np.allclose's test, without its cost on every training sample
-    if not (abs(k20) <= 1e-8 and abs(k21) <= 1e-8 and abs(k22 - 1.0) <= 1e-8 + 1e-5):
-        raise ValueError(f"rotation_about_principal_point: K's last row must be [0, 0, 1], got {K[2].tolist()}")
-    return (K @ rotation_z(theta) @ np.linalg.inv(K))[:2]
+    last = K[..., 2, :].reshape(-1, 3)  # np.allclose's test, without its overhead on every training batch
+    bad = ~((np.abs(last[:, 0]) <= 1e-8) & (np.abs(last[:, 1]) <= 1e-8) & (np.abs(last[:, 2] - 1.0) <= 1e-8 + 1e-5))
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        which = f" ({names[i]})" if names is not None else (f" (matrix {i})" if K.ndim > 2 else "")
+        raise ValueError(
+            f"rotation_about_principal_point: K's last row must be [0, 0, 1], got {last[i].tolist()}{which}"
+        )
+    return (K @ rotation_z(theta) @ np.linalg.inv(K))[..., :2, :]
 
 
-def crop_affine(center: np.ndarray | tuple[float, float], side: float, out_size: int) -> np.ndarray:
+def crop_affine(center: np.ndarray | tuple[float, float], side: float | np.ndarray, out_size: int) -> np.ndarray:
     """Scale + translation mapping the square of ``side`` px centred on ``center`` (px) to ``[−0.5, S − 0.5)²``.
 
     Returns ``(2, 3)`` float64 with ``S = out_size``; ``center`` lands on ``((S − 1)/2, (S − 1)/2)``, the centre of
-    the output image under the integer-pixel-centre convention.
+    the output image under the integer-pixel-centre convention. Batched alike: ``center (B, 2)``, ``side (B,)`` →
+    ``(B, 2, 3)``.
     """
-    if side <= 0:
-        raise ValueError(f"crop_affine: side must be > 0 px, got {side}")
-    s = out_size / side
-    cx, cy = (float(v) for v in center)
-    half = (out_size - 1) / 2.0
-    return np.array([[s, 0.0, half - s * cx], [0.0, s, half - s * cy]])
+    side = np.asarray(side, dtype=np.float64)
+    if (side <= 0).any():
+        raise ValueError(f"crop_affine: side must be > 0 px, got {side.tolist()}")
+    zoom = out_size / side
+    out = np.zeros(side.shape + (2, 3))
+    out[..., 0, 0] = out[..., 1, 1] = zoom
+    out[..., :, 2] = (out_size - 1) / 2.0 - zoom[..., None] * np.asarray(center, dtype=np.float64)
+    return out
 
 
 def to_original_image(points_crop: ArrayT, m_inv: ArrayT) -> ArrayT:
@@ -428,10 +447,8 @@ class SampleBuilder:
         self.std = tuple(float(v) for v in std)
         self.border = border
 
-    def __call__(
-        self, record: HandRecord, image: np.ndarray, rng: np.random.Generator | None = None
-    ) -> dict[str, Any]:
-        """Build one sample: :meth:`finish` of a one-element list of :meth:`build`.
+    def __call__(self, record: HandRecord, image: np.ndarray, rng: np.random.Generator | None = None) -> dict[str, Any]:
+        """Build one sample: the one sample of :meth:`batch` of one.
 
         Args:
             record: the hand, in original-image coordinates.
@@ -448,134 +465,182 @@ class SampleBuilder:
             ``rotation (3, 3)`` = R_z(θ); ``orig_size (2,)`` int64 ``(H, W)``; ``image_path`` str. Invalid joints are set to 0; without 3D or K
             the corresponding tensors are zeros.
         """
-        return self.finish([self.build(record, image, rng)])[0]
+        return SampleBatch(self.batch([record], [image], [rng]))[0]
 
-    def build(
-        self, record: HandRecord, image: np.ndarray, rng: np.random.Generator | None = None
-    ) -> PendingSample:
-        """Everything of one sample but its pixels' colour and normalisation, which :meth:`finish` applies to a whole
-        batch at once; every random draw is made here, in the order :meth:`__call__` has always made them."""
-        where = f"SampleBuilder({record.image_path!r})"
-        rgb = _as_rgb(image, where)
-        height, width = rgb.shape[:2]
-        n_valid = int(record.valid2d.sum())
-        if n_valid < 2:
+    def batch(
+        self,
+        records: Sequence[HandRecord],
+        images: Sequence[np.ndarray],
+        rngs: Sequence[np.random.Generator | None],
+    ) -> dict[str, Any]:
+        """The collated batch of ``records`` with their decoded images: every field of :meth:`__call__` stacked
+        along a first axis of ``len(records)`` (the flags as bool tensors, ``image_path`` a list), as
+        ``default_collate`` of the samples one at a time gives it, bit for bit.
+
+        Each sample's random draws come from its own generator in a fixed order (rotation, scale, shift, then its
+        colour draws), so a sample does not depend on its neighbours; the geometry is computed for the whole batch
+        in array operations, each image is warped once (``cv2.warpAffine``), and the crops' colour augmentation and
+        normalisation run as one vectorised pass over the stack (:func:`color_augment_images`,
+        :func:`normalize_images`).
+        """
+        n = len(records)
+        if not n or len(images) != n or len(rngs) != n:
             raise ValueError(
-                f"{where}: needs at least 2 valid 2D joints to place the crop, got {n_valid}; "
-                "drop such records in the dataset reader"
+                f"SampleBuilder.batch: expected as many images and generators as records (at least one), got "
+                f"{n} records, {len(images)} images, {len(rngs)} generators"
             )
-        _check_overlap(record, width, height, where)
-
+        s = self.image_size
         aug = self.augment if self.augment.enabled else None
-        if aug is not None and rng is None:
-            rng = np.random.default_rng()
-        # Geometric draws first and always in the same order, so colour settings never change the geometry.
-        theta = math.radians(float(rng.uniform(-aug.rotation_deg, aug.rotation_deg))) if aug else 0.0
-        scale = float(rng.uniform(*aug.scale_range)) if aug else 1.0
-        shift = rng.uniform(-aug.translation, aug.translation, size=2) if aug else np.zeros(2)
+        rgbs = [_as_rgb(image, f"SampleBuilder({r.image_path!r})") for r, image in zip(records, images)]
+        sizes = np.array([rgb.shape[:2] for rgb in rgbs], dtype=np.int64)  # (B, 2) = (H, W)
+        width = sizes[:, 1].astype(np.float64)
+        valid2d = np.stack([r.valid2d for r in records])
+        joints2d_orig = np.stack([r.joints2d for r in records])
+        _check_placeable(records, joints2d_orig, valid2d, sizes)
 
-        # 1. Mirror (left hands only).
-        rec = mirror_record(record, width) if record.is_left else record
-        mirror = mirror_affine(width) if record.is_left else np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
-        valid2d = rec.valid2d
-        pts = rec.joints2d.astype(np.float64)
+        # Each sample's draws from its own generator, geometric first and always in the same order, so colour
+        # settings never change the geometry.
+        thetas, scales, shifts, draws = np.zeros(n), np.ones(n), np.zeros((n, 2)), []
+        if aug is not None:
+            for i, rng in enumerate(rngs):
+                rng = np.random.default_rng() if rng is None else rng
+                thetas[i] = math.radians(float(rng.uniform(-aug.rotation_deg, aug.rotation_deg)))
+                scales[i] = float(rng.uniform(*aug.scale_range))
+                shifts[i] = rng.uniform(-aug.translation, aug.translation, size=2)
+                draws.append(draw_color(aug, rng, (s, s, 3)))
 
-        # 2. Rotate: about the principal point if K is known, else about the joints' box centre (2D only; there
-        #    the pivot only shifts the rotated joints, which the crop below re-centres, so any pivot gives one M).
-        if rec.K is not None:
-            rot = rotation_about_principal_point(rec.K, theta)
-        else:
-            lo, hi = pts[valid2d].min(axis=0), pts[valid2d].max(axis=0)
-            pivot = 0.5 * (lo + hi)
-            rot = rotation_about_principal_point(np.array([[1, 0, pivot[0]], [0, 1, pivot[1]], [0, 0, 1]]), theta)
+        # 1. Mirror (left hands only): u → (W − 1) − u, rounded to float32 as a mirrored record stores it.
+        left = np.array([bool(r.is_left) for r in records])
+        pts = joints2d_orig.astype(np.float64)
+        pts[left, :, 0] = ((width[left, None] - 1.0) - pts[left, :, 0]).astype(np.float32)
+        mirror = np.zeros((n, 2, 3))
+        mirror[:, 0, 0], mirror[:, 1, 1] = np.where(left, -1.0, 1.0), 1.0
+        mirror[left, 0, 2] = width[left] - 1.0
+        has_k = np.array([r.K is not None for r in records])
+        intrinsics = np.zeros((n, 3, 3))
+        for i in np.flatnonzero(has_k):
+            k = records[i].K
+            intrinsics[i] = mirror_intrinsics(k, int(sizes[i, 1])).astype(np.float32) if left[i] else k
+
+        # 2. Rotate: about the principal point if K is known, else about the valid joints' box centre (2D only;
+        #    there the pivot only shifts the rotated joints, which the crop below re-centres).
+        pivots = intrinsics.copy()
+        if not has_k.all():
+            lo, hi = _valid_box(pts, valid2d)
+            centre = 0.5 * (lo + hi)
+            plain = ~has_k
+            pivots[plain] = np.eye(3)
+            pivots[plain, :2, 2] = centre[plain]
+        rot = rotation_about_principal_point(pivots, thetas, [f"sample {r.image_path!r}" for r in records])
         pts = apply_affine(rot, pts)
 
         # 3. Square crop around the rotated valid joints (or the record's own crop points, HandRecord.crop2d).
-        box = pts[valid2d] if rec.crop2d is None else apply_affine(rot, rec.crop2d.astype(np.float64))
-        lo, hi = box.min(axis=0), box.max(axis=0)
+        lo, hi = _valid_box(pts, valid2d)
+        for i in (i for i, r in enumerate(records) if r.crop2d is not None):
+            crop2d = _mirror_x(records[i].crop2d, int(sizes[i, 1])) if left[i] else records[i].crop2d
+            box = apply_affine(rot[i], crop2d.astype(np.float64))
+            lo[i], hi[i] = box.min(axis=0), box.max(axis=0)
         # A 1-px floor keeps the crop defined when the valid joints coincide.
-        side = max(float((hi - lo).max()), 1.0) * self.scale_factor * scale
-        center = 0.5 * (lo + hi) + shift * side
-        a_crop = crop_affine(center, side, self.image_size)
+        side = np.maximum((hi - lo).max(axis=1), 1.0) * self.scale_factor * scales
+        centre = 0.5 * (lo + hi) + shifts * side[:, None]
+        a_crop = crop_affine(centre, side, s)
         joints2d = apply_affine(a_crop, pts)
 
-        # 4. One warp of the original image.
+        # 4. One warp of each original image.
         m = compose_affine(a_crop, compose_affine(rot, mirror))
-        crop = cv2.warpAffine(
-            rgb,
-            m,
-            (self.image_size, self.image_size),
-            flags=cv2.INTER_LINEAR,
-            borderMode=BORDERS[self.border],
-            borderValue=(0, 0, 0),
-        )
+        crops = np.empty((n, s, s, 3), dtype=np.uint8)
+        for i, rgb in enumerate(rgbs):
+            cv2.warpAffine(rgb, m[i], (s, s), dst=crops[i], flags=cv2.INTER_LINEAR,
+                           borderMode=BORDERS[self.border], borderValue=(0, 0, 0))  # fmt: skip
+        m_inv = np.stack([invert_affine(mi) for mi in m])
 
-        # 6. Colour augmentation of the crop: drawn here, applied with the rest of the batch in finish(), as is the
-        #    normalisation.
-        draws = draw_color(aug, rng, crop.shape) if aug else None
+        # 5./7. 3D targets (root-relative, in the rotated camera frame) and crop intrinsics.
+        valid3d = np.stack([r.valid3d for r in records])
+        given3d = np.array([r.joints3d is not None for r in records])
+        joints3d_cam = np.zeros((n, NUM_JOINTS, 3))
+        for i in np.flatnonzero(given3d):
+            j = records[i].joints3d
+            joints3d_cam[i] = j * np.array([-1.0, 1.0, 1.0], dtype=np.float32) if left[i] else j
+        rotation = rotation_z(thetas)
+        rotated = joints3d_cam @ rotation.swapaxes(-1, -2)
+        root3d = np.where(given3d[:, None], rotated[:, ROOT], 0.0)
+        joints3d = np.where(given3d[:, None, None] & valid3d[..., None], rotated - root3d[:, None], 0.0)
+        k_crop = np.where(has_k[:, None, None], _to3x3(a_crop) @ intrinsics, 0.0)
+        has3d = given3d & valid3d.any(axis=1)
 
-        # 5./7. 3D targets and crop intrinsics.
-        rotation = rotation_z(theta)
-        has3d = rec.joints3d is not None and bool(rec.valid3d.any())
-        joints3d = np.zeros((NUM_JOINTS, 3))
-        root3d = np.zeros(3)
-        if rec.joints3d is not None:
-            rotated = rec.joints3d.astype(np.float64) @ rotation.T
-            root3d = rotated[ROOT]
-            joints3d = np.where(rec.valid3d[:, None], rotated - root3d, 0.0)
-        k_crop = _to3x3(a_crop) @ rec.K.astype(np.float64) if rec.K is not None else np.zeros((3, 3))
+        inside2d = valid2d & np.all((joints2d >= -0.5) & (joints2d < s - 0.5), axis=2)
+        joints2d = np.where(valid2d[..., None], joints2d, 0.0)
 
-        s = self.image_size
-        inside2d = valid2d & np.all((joints2d >= -0.5) & (joints2d < s - 0.5), axis=1)
-        joints2d = np.where(valid2d[:, None], joints2d, 0.0)
-
-        fields = {
+        # 6. Colour augmentation and normalisation of the crops, the whole stack at once.
+        pixels = color_augment_images(crops, draws) if aug is not None else crops
+        return {
+            "image": normalize_images(pixels, self.mean, self.std),
             "joints2d": _f32(joints2d),
             "joints3d": _f32(joints3d),
             "root3d": _f32(root3d),
-            "valid2d": torch.from_numpy(valid2d.copy()),
+            "valid2d": torch.from_numpy(valid2d),
             "inside2d": torch.from_numpy(inside2d),
-            "valid3d": torch.from_numpy(rec.valid3d.copy()),
+            "valid3d": torch.from_numpy(valid3d),
             # Visibility is reported, never applied to the targets: losses use every annotated joint.
-            "visible": torch.from_numpy(rec.visible_or_all.copy()),
-            "has_visible": rec.visible is not None,
-            "has3d": has3d,
-            "has_root3d": has3d and bool(rec.valid3d[ROOT]),
+            "visible": torch.from_numpy(np.stack([r.visible_or_all for r in records])),
+            "has_visible": torch.tensor([r.visible is not None for r in records]),
+            "has3d": torch.from_numpy(has3d),
+            "has_root3d": torch.from_numpy(has3d & valid3d[:, ROOT]),
             "K_crop": _f32(k_crop),
-            "has_K": rec.K is not None,
+            "has_K": torch.from_numpy(has_k),
             "M": _f32(m),
-            "M_inv": _f32(invert_affine(m)),
+            "M_inv": _f32(m_inv),
             "rotation": _f32(rotation),
-            "is_left": bool(record.is_left),
-            "orig_size": torch.from_numpy(np.array([height, width], dtype=np.int64)),
-            "image_path": str(record.image_path),
+            "is_left": torch.from_numpy(left),
+            "orig_size": torch.from_numpy(sizes),
+            "image_path": [str(r.image_path) for r in records],
         }
-        return PendingSample(crop, draws, fields)
-
-    def finish(self, pending: list[PendingSample]) -> list[dict[str, Any]]:
-        """The samples of :meth:`build` results with their ``image``: the crops' colour augmentation and
-        normalisation in one vectorised pass over the stack (:func:`color_augment_images`,
-        :func:`normalize_images`), each sample bit for bit as :meth:`__call__` builds it alone."""
-        if not pending:
-            return []
-        crops = np.stack([p.crop for p in pending])
-        draws = [p.draws for p in pending]
-        if all(d is not None for d in draws):
-            crops = color_augment_images(crops, draws)  # type: ignore[arg-type]
-        elif any(d is not None for d in draws):
-            raise ValueError("SampleBuilder.finish: a batch mixes augmented and plain samples; finish them apart")
-        images = normalize_images(crops, self.mean, self.std)
-        return [{"image": image, **p.fields} for image, p in zip(images, pending)]
 
 
-@dataclass
-class PendingSample:
-    """A sample from :meth:`SampleBuilder.build`: its ``(S, S, 3)`` uint8 crop, its colour draws (None without
-    augmentation) and every other field of the sample."""
+#: The per-sample flags: bool tensors in a batch, Python bools in a sample alone.
+FLAG_KEYS = ("has_visible", "has3d", "has_root3d", "has_K", "is_left")
 
-    crop: np.ndarray
-    draws: ColorDraws | None
-    fields: dict[str, Any]
+
+class SampleBatch(Sequence):
+    """A collated batch (:meth:`SampleBuilder.batch`) seen as the sequence of its samples: ``batch[i]`` is sample
+    ``i`` as :meth:`SampleBuilder.__call__` gives it (tensors are views of the batch's; flags Python bools, an
+    ``index`` a Python int), and :attr:`collated` the batch itself, which :func:`collate_samples` hands on without
+    stacking anything again. The datasets' ``__getitems__`` return it, so a DataLoader with PyTorch's default
+    collation still gets a list-like of samples."""
+
+    def __init__(self, collated: dict[str, Any]) -> None:
+        self.collated = collated
+        self._len = len(collated["image_path"])
+
+    def __len__(self) -> int:
+        return self._len
+
+    def __getitem__(self, i: int) -> dict[str, Any]:  # type: ignore[override]
+        if not -self._len <= i < self._len:
+            raise IndexError(f"SampleBatch: sample {i} of a batch of {self._len}")
+        out: dict[str, Any] = {}
+        for key, value in self.collated.items():
+            if key in FLAG_KEYS:
+                out[key] = bool(value[i])
+            elif key == "index":
+                out[key] = int(value[i])
+            else:
+                out[key] = value[i]
+        return out
+
+
+def collate_samples(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """The data loaders' collation: a :class:`SampleBatch` is already collated; anything else goes through
+    ``torch.utils.data.default_collate``."""
+    if isinstance(samples, SampleBatch):
+        return samples.collated
+    return torch.utils.data.default_collate(samples)
+
+
+def _valid_box(points: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per-sample bounding box ``(lo, hi)``, each ``(B, 2)``, of the ``valid`` ``(B, N)`` points of ``(B, N, 2)``."""
+    mask = valid[..., None]
+    return np.where(mask, points, np.inf).min(axis=1), np.where(mask, points, -np.inf).max(axis=1)
 
 
 def _f32(a: np.ndarray) -> torch.Tensor:
@@ -584,13 +649,23 @@ def _f32(a: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.array(a, dtype=np.float32))
 
 
-def _check_overlap(record: HandRecord, width: int, height: int, where: str) -> None:
-    """Reject an image that cannot be the record's: the valid joints' box misses the image entirely."""
-    pts = record.joints2d[record.valid2d]
-    lo, hi = pts.min(axis=0), pts.max(axis=0)
-    if hi[0] < -0.5 or hi[1] < -0.5 or lo[0] > width - 0.5 or lo[1] > height - 0.5:
+def _check_placeable(
+    records: Sequence[HandRecord], joints2d: np.ndarray, valid2d: np.ndarray, sizes: np.ndarray
+) -> None:
+    """Reject a record whose crop cannot be placed: fewer than 2 valid 2D joints, or an image that cannot be the
+    record's (the valid joints' box misses the ``(H, W)`` image of ``sizes`` entirely)."""
+    counts = valid2d.sum(axis=1)
+    for i in np.flatnonzero(counts < 2):
         raise ValueError(
-            f"{where}: the valid 2D joints span x [{lo[0]:.1f}, {hi[0]:.1f}], y [{lo[1]:.1f}, {hi[1]:.1f}] px, "
-            f"entirely outside the {width}x{height} image; the image does not match the record "
-            "(wrong file, or a reader that rescaled the image or the joints)"
+            f"SampleBuilder({records[i].image_path!r}): needs at least 2 valid 2D joints to place the crop, got "
+            f"{int(counts[i])}; drop such records in the dataset reader"
+        )
+    lo, hi = _valid_box(joints2d.astype(np.float64), valid2d)
+    height, width = sizes[:, 0], sizes[:, 1]
+    outside = (hi[:, 0] < -0.5) | (hi[:, 1] < -0.5) | (lo[:, 0] > width - 0.5) | (lo[:, 1] > height - 0.5)
+    for i in np.flatnonzero(outside):
+        raise ValueError(
+            f"SampleBuilder({records[i].image_path!r}): the valid 2D joints span x [{lo[i, 0]:.1f}, {hi[i, 0]:.1f}], "
+            f"y [{lo[i, 1]:.1f}, {hi[i, 1]:.1f}] px, entirely outside the {width[i]}x{height[i]} image; the image "
+            "does not match the record (wrong file, or a reader that rescaled the image or the joints)"
         )

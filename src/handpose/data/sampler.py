@@ -19,6 +19,8 @@ import numpy as np
 import torch
 from torch.utils.data import ConcatDataset, Dataset, Sampler
 
+from handpose.data.sample import SampleBatch
+
 
 def sample_rng(seed: int, epoch: int, index: int) -> np.random.Generator:
     """The augmentation generator of sample ``index`` in ``epoch`` of a run seeded ``seed``."""
@@ -78,9 +80,9 @@ class SeededSamples(Dataset):
     def __getitem__(self, key: tuple[int, int] | int) -> dict[str, Any]:
         return self.__getitems__([key])[0]
 
-    def __getitems__(self, keys: list[tuple[int, int] | int]) -> list[dict[str, Any]]:
-        """The DataLoader's batched fetch: each part's samples built together (their pixels finished as one batch),
-        the same samples bit for bit as one key at a time."""
+    def __getitems__(self, keys: list[tuple[int, int] | int]) -> SampleBatch:
+        """The DataLoader's batched fetch: each part's samples built as one batch, the parts' batches joined in the
+        order of ``keys``; the same samples bit for bit as one key at a time."""
         groups: dict[int, tuple[Dataset, list[int], list[int], list[np.random.Generator]]] = {}
         indices = []
         for position, key in enumerate(keys):
@@ -91,10 +93,24 @@ class SeededSamples(Dataset):
             group[2].append(local)
             group[3].append(sample_rng(self.seed, epoch, index))
             indices.append(int(index))
-        out: list[dict[str, Any]] = [{} for _ in keys]
-        for part, positions, locals_, rngs in groups.values():
-            for position, sample in zip(positions, part.samples(locals_, rngs)):  # type: ignore[attr-defined]
-                out[position] = sample
-        for sample, index in zip(out, indices):
-            sample["index"] = index
-        return out
+        batches = [(positions, part.batch(locals_, rngs)) for part, positions, locals_, rngs in groups.values()]
+        out = batches[0][1] if len(batches) == 1 else _joined(batches, len(keys))
+        out["index"] = torch.tensor(indices, dtype=torch.int64)
+        return SampleBatch(out)
+
+
+def _joined(batches: list[tuple[list[int], dict[str, Any]]], n: int) -> dict[str, Any]:
+    """One batch of ``n`` samples from the parts' batches, each sample at its position (the batches' keys agree:
+    one builder's fields)."""
+    order = torch.tensor([p for positions, _ in batches for p in positions])
+    where = torch.empty(n, dtype=torch.int64)
+    where[order] = torch.arange(n)  # sample at position p is row where[p] of the concatenation
+    out: dict[str, Any] = {}
+    for key, first in batches[0][1].items():
+        values = [b[key] for _, b in batches]
+        if isinstance(first, torch.Tensor):
+            out[key] = torch.cat(values)[where]
+        else:
+            joined = [v for part in values for v in part]
+            out[key] = [joined[i] for i in where.tolist()]
+    return out
