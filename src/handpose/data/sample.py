@@ -655,7 +655,8 @@ def _check_placeable(
     """Reject a record whose crop cannot be placed: fewer than 2 valid 2D joints, or an image that cannot be the
     record's (the valid joints' box misses the ``(H, W)`` image of ``sizes`` entirely)."""
     counts = valid2d.sum(axis=1)
-    for i in np.flatnonzero(counts < 2):
+    if (counts < 2).any():
+        i = int(np.argmax(counts < 2))
         raise ValueError(
             f"SampleBuilder({records[i].image_path!r}): needs at least 2 valid 2D joints to place the crop, got "
             f"{int(counts[i])}; drop such records in the dataset reader"
@@ -663,7 +664,8 @@ def _check_placeable(
     lo, hi = _valid_box(joints2d.astype(np.float64), valid2d)
     height, width = sizes[:, 0], sizes[:, 1]
     outside = (hi[:, 0] < -0.5) | (hi[:, 1] < -0.5) | (lo[:, 0] > width - 0.5) | (lo[:, 1] > height - 0.5)
-    for i in np.flatnonzero(outside):
+    if outside.any():
+        i = int(np.argmax(outside))
         raise ValueError(
             f"SampleBuilder({records[i].image_path!r}): the valid 2D joints span x [{lo[i, 0]:.1f}, {hi[i, 0]:.1f}], "
             f"y [{lo[i, 1]:.1f}, {hi[i, 1]:.1f}] px, entirely outside the {width[i]}x{height[i]} image; the image "
