@@ -143,6 +143,30 @@ def test_mirror_consistency_and_involution(K: np.ndarray) -> None:
     assert back.is_left == rec.is_left and back.meta == rec.meta
 
 
+@pytest.mark.parametrize("with_crop_points", [False, True], ids=["joints' box", "crop2d"])
+def test_a_left_hand_is_built_as_the_mirrored_right_hand(with_crop_points: bool) -> None:
+    """The builder mirrors left hands inside its batched geometry; that must agree with mirroring first
+    (``mirror_record`` + ``mirror_image``, the reference) and building the right hand it gives: the same labels,
+    intrinsics and crop, the warp differing only by the flip it no longer applies, the pixels within interpolation
+    rounding."""
+    rec = make_record(K_ANISO, is_left=True, seed=21)
+    if with_crop_points:
+        lo, hi = rec.joints2d.min(axis=0), rec.joints2d.max(axis=0)
+        rec = dataclasses.replace(rec, crop2d=np.array([lo - 12.0, hi + [25.0, 4.0]], dtype=np.float32))
+    img = np.random.default_rng(4).integers(0, 256, size=(H, W, 3), dtype=np.uint8)
+    img = cv2.GaussianBlur(img, (0, 0), 3.0)  # smooth, so interpolation rounding stays below a level or two
+    builder = SampleBuilder(image_size=64, augment=STRONG)
+    left = builder(rec, img, np.random.default_rng(9))
+    right = builder(mirror_record(rec, W), mirror_image(img), np.random.default_rng(9))
+    assert left["is_left"] and not right["is_left"]
+    for key in ("joints2d", "joints3d", "K_crop", "rotation", "valid2d", "inside2d", "valid3d"):
+        np.testing.assert_allclose(left[key].double().numpy(), right[key].double().numpy(), atol=1e-3, err_msg=key)
+    flip = np.array([[-1.0, 0.0, W - 1.0], [0.0, 1.0, 0.0]])
+    np.testing.assert_allclose(left["M"].double().numpy(), compose_affine(right["M"].double().numpy(), flip), atol=1e-3)
+    diff = np.abs(denormalize_image(left["image"]).astype(int) - denormalize_image(right["image"]).astype(int))
+    assert diff.mean() < 0.5 and diff.max() <= 3
+
+
 def test_mirror_image_involution_and_pixel_convention() -> None:
     img = np.random.default_rng(0).integers(0, 256, size=(H, W, 3), dtype=np.uint8)
     np.testing.assert_array_equal(mirror_image(mirror_image(img)), img)
