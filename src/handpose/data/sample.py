@@ -161,7 +161,7 @@ def mirror_record(record: HandRecord, image_width: int) -> HandRecord:
     joints2d = _mirror_x(record.joints2d, image_width)
     joints3d = None
     if record.joints3d is not None:
-        joints3d = record.joints3d * np.array([-1.0, 1.0, 1.0], dtype=np.float32)
+        joints3d = record.joints3d * _MIRROR_3D
     K = None if record.K is None else mirror_intrinsics(record.K, image_width).astype(np.float32)
     return dataclasses.replace(
         record,
@@ -177,9 +177,15 @@ def mirror_record(record: HandRecord, image_width: int) -> HandRecord:
     )
 
 
-def _mirror_x(points: np.ndarray, image_width: int) -> np.ndarray:
+#: The mirror of 3D camera coordinates, ``x → −x`` (float32, as records store their joints).
+_MIRROR_3D = np.array([-1.0, 1.0, 1.0], dtype=np.float32)
+
+
+def _mirror_x(points: np.ndarray, image_width: int | np.ndarray) -> np.ndarray:
+    """``u → (W − 1) − u`` of ``(..., N, 2)`` points, rounded to float32 as a record stores them; ``image_width`` a
+    number or one per leading index (``(B,)`` for ``(B, N, 2)``)."""
     out = points.astype(np.float64)
-    out[:, 0] = (image_width - 1.0) - out[:, 0]
+    out[..., 0] = (np.asarray(image_width, dtype=np.float64)[..., None] - 1.0) - out[..., 0]
     return out.astype(np.float32)
 
 
@@ -493,7 +499,6 @@ class SampleBuilder:
         aug = self.augment if self.augment.enabled else None
         rgbs = [_as_rgb(image, f"SampleBuilder({r.image_path!r})") for r, image in zip(records, images)]
         sizes = np.array([rgb.shape[:2] for rgb in rgbs], dtype=np.int64)  # (B, 2) = (H, W)
-        width = sizes[:, 1].astype(np.float64)
         valid2d = np.stack([r.valid2d for r in records])
         joints2d_orig = np.stack([r.joints2d for r in records])
         _check_placeable(records, joints2d_orig, valid2d, sizes)
@@ -512,10 +517,10 @@ class SampleBuilder:
         # 1. Mirror (left hands only): u → (W − 1) − u, rounded to float32 as a mirrored record stores it.
         left = np.array([bool(r.is_left) for r in records])
         pts = joints2d_orig.astype(np.float64)
-        pts[left, :, 0] = ((width[left, None] - 1.0) - pts[left, :, 0]).astype(np.float32)
+        pts[left] = _mirror_x(joints2d_orig[left], sizes[left, 1])
         mirror = np.zeros((n, 2, 3))
         mirror[:, 0, 0], mirror[:, 1, 1] = np.where(left, -1.0, 1.0), 1.0
-        mirror[left, 0, 2] = width[left] - 1.0
+        mirror[left, 0, 2] = sizes[left, 1] - 1.0
         has_k = np.array([r.K is not None for r in records])
         intrinsics = np.zeros((n, 3, 3))
         for i in np.flatnonzero(has_k):
@@ -560,7 +565,7 @@ class SampleBuilder:
         joints3d_cam = np.zeros((n, NUM_JOINTS, 3))
         for i in np.flatnonzero(given3d):
             j = records[i].joints3d
-            joints3d_cam[i] = j * np.array([-1.0, 1.0, 1.0], dtype=np.float32) if left[i] else j
+            joints3d_cam[i] = j * _MIRROR_3D if left[i] else j
         rotation = rotation_z(thetas)
         rotated = joints3d_cam @ rotation.swapaxes(-1, -2)
         root3d = np.where(given3d[:, None], rotated[:, ROOT], 0.0)
@@ -597,14 +602,10 @@ class SampleBuilder:
         }
 
 
-#: The per-sample flags: bool tensors in a batch, Python bools in a sample alone.
-FLAG_KEYS = ("has_visible", "has3d", "has_root3d", "has_K", "is_left")
-
-
 class SampleBatch(Sequence):
     """A collated batch (:meth:`SampleBuilder.batch`) seen as the sequence of its samples: ``batch[i]`` is sample
-    ``i`` as :meth:`SampleBuilder.__call__` gives it (tensors are views of the batch's; flags Python bools, an
-    ``index`` a Python int), and :attr:`collated` the batch itself, which :func:`collate_samples` hands on without
+    ``i`` as :meth:`SampleBuilder.__call__` gives it (tensors are views of the batch's; a field with one value per
+    sample, a flag or the ``index``, a Python scalar, as ``default_collate`` stacks such scalars), and :attr:`collated` the batch itself, which :func:`collate_samples` hands on without
     stacking anything again. The datasets' ``__getitems__`` return it, so a DataLoader with PyTorch's default
     collation still gets a list-like of samples."""
 
@@ -620,12 +621,8 @@ class SampleBatch(Sequence):
             raise IndexError(f"SampleBatch: sample {i} of a batch of {self._len}")
         out: dict[str, Any] = {}
         for key, value in self.collated.items():
-            if key in FLAG_KEYS:
-                out[key] = bool(value[i])
-            elif key == "index":
-                out[key] = int(value[i])
-            else:
-                out[key] = value[i]
+            scalar = isinstance(value, torch.Tensor) and value.ndim == 1
+            out[key] = value[i].item() if scalar else value[i]
         return out
 
 
