@@ -303,6 +303,64 @@ class StepTimer(L.Callback):
         return [(b - a) * 1e3 for a, b in zip(self.stamps, self.stamps[1:])][skip:]
 
 
+class PairedStepTimer(StepTimer):
+    """:class:`StepTimer` that measures a plain loop in step with the run: at every batch start, before the run's own
+    step, one :class:`PlainLoop` step of a *twin* of the module (a copy taken at ``on_train_start``, with its own
+    optimiser) on a copy of the same batch, already in memory.
+
+    A run's step and a plain step then alternate one by one, each pair measured within a second, so the ratio of a
+    pair is free of this host's speed drifting between blocks of steps (on a shared 2-vCPU host it moves by a third
+    between runs minutes apart, and by 10–30 % between blocks seconds apart). The run itself is unchanged: the
+    twin's step saves and restores the random-number state, and the run's step is timed from the end of the twin's
+    step to the next batch start, so the twin's time is never inside the run's.
+
+    Only meaningful with an in-process loader (``num_workers=0``): loader workers would prepare the next batch while
+    the twin steps, hiding a data wait the run has without it. :func:`handpose.bench.end_to_end.run_stage` pairs only
+    then.
+
+    ``precision`` is the Trainer's (the twin's autocast); ``None`` reads it from the Trainer.
+    """
+
+    def __init__(self, precision: str | None = None) -> None:
+        super().__init__()
+        self.precision = precision
+        self.loop: PlainLoop | None = None
+        self.resumed: list[float] = []
+        self.plain: list[float] = []
+
+    def on_train_start(self, trainer: Any, pl_module: Any) -> None:
+        import copy
+
+        twin = copy.deepcopy(pl_module)  # (LightningModule.__getstate__ leaves the Trainer out of the copy)
+        self.loop = PlainLoop(twin, self.precision or str(trainer.precision), pl_module.device)
+        twin.train()
+
+    def on_train_batch_start(self, trainer: Any, pl_module: Any, batch: Any, batch_idx: int) -> None:
+        super().on_train_batch_start(trainer, pl_module, batch, batch_idx)
+        assert self.loop is not None, "PairedStepTimer: on_train_start was not called"
+        copied = {k: v.clone() if isinstance(v, Tensor) else v for k, v in batch.items()}
+        sync = sync_for(pl_module.device)
+        cpu_rng = torch.get_rng_state()
+        cuda_rng = torch.cuda.get_rng_state_all() if pl_module.device.type == "cuda" else None
+        start = time.perf_counter()
+        self.loop.step(copied, batch_idx)
+        if sync:
+            sync()
+        end = time.perf_counter()
+        torch.set_rng_state(cpu_rng)
+        if cuda_rng is not None:
+            torch.cuda.set_rng_state_all(cuda_rng)
+        self.plain.append((end - start) * 1e3)
+        self.resumed.append(end)
+
+    def pairs_ms(self, skip: int = 1) -> tuple[list[float], list[float]]:
+        """``(run, plain)`` milliseconds per step, paired: the run's i-th step (from the end of the twin's step to the
+        next batch start) and the twin's step just before it; the first ``skip`` pairs dropped, and the last batch
+        (no next start to end it)."""
+        run = [(b - a) * 1e3 for a, b in zip(self.resumed, self.stamps[1:])]
+        return run[skip:], self.plain[: len(run)][skip:]
+
+
 class ListDataset(torch.utils.data.Dataset):
     """Ready-made batches served as they are (``DataLoader(ListDataset(batches), batch_size=None)``)."""
 
@@ -369,6 +427,48 @@ def lightning_block(
     with _quiet():
         trainer.fit(module, train_dataloaders=block_loader(batches, steps))
     return timer.intervals_ms(skip)
+
+
+def paired_lightning_block(
+    cfg: Any, stage: str, module: Any, batches: list[dict[str, Any]], steps: int, root: str, skip: int = 2
+) -> tuple[list[float], list[float]]:
+    """:func:`lightning_block` with a :class:`PairedStepTimer`: ``(lightning, plain)`` milliseconds per step, each
+    Lightning step paired with the plain step of a twin of ``module`` on the same batch just before it."""
+    timer = PairedStepTimer(precision_of(cfg, stage))
+    StepTimer.instances.remove(timer)
+    trainer = make_trainer(cfg, stage, root, [timer], steps)
+    with _quiet():
+        trainer.fit(module, train_dataloaders=block_loader(batches, steps))
+    return timer.pairs_ms(skip)
+
+
+def paired_plain_block(
+    loop: PlainLoop, batches: list[dict[str, Any]], steps: int, skip: int = 2
+) -> tuple[list[float], list[float]]:
+    """The pairing's own control: ``loop`` on ``batches`` with a twin's plain step before each of its steps, timed
+    as :class:`PairedStepTimer` times a run. Both sides run the same code, so their per-step ratio is 1 up to what
+    the pairing itself resolves. Returns ``(host, twin)`` milliseconds per step, ``skip`` leading pairs dropped."""
+    import copy
+
+    loop.module.to(loop.device).train()
+    twin = PlainLoop(copy.deepcopy(loop.module), loop.precision, loop.device)
+    twin.module.train()
+    sync = sync_for(loop.device)
+    host_ms: list[float] = []
+    twin_ms: list[float] = []
+    for i, batch in enumerate(block_loader(batches, steps)):
+        copied = {k: v.clone() if isinstance(v, Tensor) else v for k, v in batch.items()}
+        start = time.perf_counter()
+        twin.step(copied, i)
+        if sync:
+            sync()
+        middle = time.perf_counter()
+        loop.step(batch, i)
+        if sync:
+            sync()
+        host_ms.append((time.perf_counter() - middle) * 1e3)
+        twin_ms.append((middle - start) * 1e3)
+    return host_ms[skip:], twin_ms[skip:]
 
 
 def write_script_json(path: Any, overrides: list[str], results: dict[str, Any], **settings: Any) -> None:
