@@ -45,6 +45,8 @@ FIGURE_KEYS = {
     "skipped",
     "repeat_ratios",
     "target_within_spread",
+    "target_within_ci",
+    "paired",
 }
 
 
@@ -223,7 +225,7 @@ def test_repeat_ratios_pair_the_sides_by_repeat():
     b = side("b", 2.0, "ms", [1.0, 2.0, 2.0, 3.0])
     fig = figure(Context(), "framework.prior", "t", a, b, 4, "a / b", target=("<=", 2.5))
     # per repeat 2, 2, 3, 3: quartiles (inclusive) 2 and 3, median 2.5; the ratio itself stays median(a) / median(b)
-    assert fig["repeat_ratios"] == {"median": 2.5, "q1": 2.0, "q3": 3.0, "n": 4}
+    assert fig["repeat_ratios"] == {"median": 2.5, "q1": 2.0, "q3": 3.0, "n": 4, "ci_low": None, "ci_high": None}
     assert fig["ratio"] == pytest.approx(2.0) and fig["meets_target"] is True
     assert fig["target_within_spread"] is True
     assert "undecided" in report._target(fig)
@@ -231,6 +233,39 @@ def test_repeat_ratios_pair_the_sides_by_repeat():
     assert tight["target_within_spread"] is False and "undecided" not in report._target(tight)
     unpaired = figure(Context(), "framework.prior", "t", a, side("b", 2.0, "ms", [1.0, 2.0]), 4, "a / b")
     assert unpaired["repeat_ratios"] is None and unpaired["target_within_spread"] is None
+
+
+def test_the_median_interval_is_the_sign_test_interval():
+    """Against the binomial distribution itself (scipy): the interval [x_(k), x_(n-k+1)] with the largest k whose
+    two tails together hold at most 5 %."""
+    from scipy.stats import binom
+
+    from handpose.bench.core import median_interval
+
+    assert median_interval([3.0, 1.0, 2.0, 5.0, 4.0]) == (None, None)  # 2 / 2^5 > 5 %: no 95 % interval
+    assert median_interval([6.0, 1.0, 3.0, 2.0, 5.0, 4.0]) == (1.0, 6.0)
+    for n in (6, 9, 20, 33, 66, 100):
+        values = [float(v) for v in np.random.default_rng(n).permutation(n)]  # x_(i) = i - 1
+        k = max(j for j in range(1, n // 2 + 1) if 2 * binom.cdf(j - 1, n, 0.5) <= 0.05)
+        assert median_interval(values) == (k - 1.0, n - k + 0.0), n
+
+
+def test_a_paired_figure_is_the_median_of_its_pairs_and_decided_by_its_interval():
+    from handpose.bench.core import Context, figure, side
+
+    b_ms = [100.0 + 10 * (i % 5) for i in range(40)]  # the host's speed drifting
+    a_ms = [x * (0.94 if i % 2 else 0.96) for i, x in enumerate(b_ms)]  # every pair: 0.94 or 0.96
+    a, b = side("a", float(np.median(a_ms)), "ms", a_ms), side("b", float(np.median(b_ms)), "ms", b_ms)
+    fig = figure(Context(), "framework.prior", "t", a, b, 40, "a / b", target=("<=", 0.955), paired=True)
+    assert fig["paired"] is True and fig["ratio"] == pytest.approx(0.95)  # the pairs' median, not a ratio of medians
+    assert fig["repeat_ratios"]["ci_low"] == pytest.approx(0.94) and fig["repeat_ratios"]["ci_high"] == pytest.approx(0.96)
+    assert fig["target_within_spread"] is True and fig["target_within_ci"] is True
+    assert "undecided: the 95 % interval of the per-step ratios' median, 0.94–0.96" in report._target(fig)
+    clear = figure(Context(), "framework.prior", "t", a, b, 40, "a / b", target=("<=", 0.97), paired=True)
+    assert clear["meets_target"] is True and clear["target_within_ci"] is False
+    assert report._target(clear).startswith("≤ 0.97: met (the 95 % interval")
+    with pytest.raises(ValueError, match="paired=True"):
+        figure(Context(), "framework.prior", "t", a, side("b", 1.0, "ms", [1.0]), 40, "a / b", paired=True)
 
 
 def test_compile_is_measured_only_at_the_full_size():

@@ -170,7 +170,11 @@ def _one_line(fig: dict[str, Any]) -> str:
     if fig.get("target"):
         t = fig["target"]
         target = f"  target {t['op']} {t['value']}: {'met' if fig['meets_target'] else 'NOT met'}"
-        if fig.get("target_within_spread"):
+        r = fig.get("repeat_ratios") or {}
+        if r.get("ci_low") is not None:
+            undecided = "undecided: " if fig.get("target_within_ci") else ""
+            target += f" ({undecided}95 % interval {r['ci_low']:.3g}–{r['ci_high']:.3g})"
+        elif fig.get("target_within_spread"):
             target += " (within the repeats' spread)"
     return (
         f"  {fig['id']:<44} {fig['ratio']:>8.3f}x   {a['value']:.4g} {a['unit']} vs {b['value']:.4g} {b['unit']}"

@@ -191,8 +191,10 @@ def figure(
     unit_id: str | None = None,
     warmup: int | None = None,
     gpu: bool = False,
+    paired: bool = False,
 ) -> dict[str, Any]:
-    """The record of one figure: ``ratio = a["value"] / b["value"]``.
+    """The record of one figure: ``ratio = a["value"] / b["value"]``, or with ``paired`` the median of the per-sample
+    ratios (``a``'s and ``b``'s i-th samples measured as one pair, e.g. two training steps in step).
 
     Args:
         meaning: what the ratio says, e.g. ``"Lightning time / plain time per step"``.
@@ -202,12 +204,17 @@ def figure(
     """
     av, bv = a.get("value"), b.get("value")
     ratio = av / bv if isinstance(av, (int, float)) and isinstance(bv, (int, float)) and bv else None
+    spread = repeat_ratios(a, b)
+    if paired:
+        if spread is None:
+            raise ValueError(f"figure {fig_id}: paired=True needs samples of the same length on both sides")
+        ratio = spread["median"]
     if ratio is not None and not math.isfinite(ratio):
         ratio = None
     meets = None
     if target is not None and ratio is not None:
         meets = ratio <= target[1] if target[0] == "<=" else ratio >= target[1]
-    spread = repeat_ratios(a, b)
+    ci = None if spread is None else (spread.get("ci_low"), spread.get("ci_high"))
     return {
         "id": fig_id,
         "group": fig_id.split(".")[0],
@@ -221,6 +228,10 @@ def figure(
         "target_within_spread": (
             None if spread is None or target is None else bool(spread["q1"] <= target[1] <= spread["q3"])
         ),
+        "target_within_ci": (
+            None if ci is None or ci[0] is None or target is None else bool(ci[0] <= target[1] <= ci[1])
+        ),
+        "paired": bool(paired),
         "a": a,
         "b": b,
         "repeats": int(repeats),
@@ -245,7 +256,33 @@ def repeat_ratios(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any] | None
     if not per:
         return None
     q1, q3 = (per[0], per[0]) if len(per) < 2 else _quartiles(per)
-    return {"median": _num(statistics.median(per)), "q1": _num(q1), "q3": _num(q3), "n": len(per)}
+    low, high = median_interval(per)
+    return {
+        "median": _num(statistics.median(per)),
+        "q1": _num(q1),
+        "q3": _num(q3),
+        "n": len(per),
+        "ci_low": _num(low),
+        "ci_high": _num(high),
+    }
+
+
+def median_interval(values: list[float], level: float = 0.95) -> tuple[float | None, float | None]:
+    """A distribution-free confidence interval of the median: the order statistics ``x_(k)`` and ``x_(n-k+1)`` with
+    the largest ``k`` for which ``2 · P(Binomial(n, 1/2) < k) ≤ 1 - level`` (the sign-test interval; e.g. Conover,
+    *Practical Nonparametric Statistics*, 3rd ed., 1999, §3.2). ``(None, None)`` where ``n`` is too small for the
+    level (fewer than 6 values at 95 %)."""
+    xs = sorted(values)
+    n = len(xs)
+    k, below = 0, 0.0  # below = P(B < k + 1) as k grows
+    while k < n // 2:
+        below += math.comb(n, k) / 2**n
+        if 2 * below > 1 - level:
+            break
+        k += 1
+    if k == 0:
+        return None, None
+    return xs[k - 1], xs[n - k]
 
 
 def _quartiles(values: list[float]) -> tuple[float, float]:
@@ -274,6 +311,8 @@ def skipped(
         "meets_target": None,
         "repeat_ratios": None,
         "target_within_spread": None,
+        "target_within_ci": None,
+        "paired": False,
         "a": None,
         "b": None,
         "repeats": 0,

@@ -87,7 +87,7 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
         note = (
             f"{runs} run(s) of {steps} batches, each of the run's steps right after one plain step of a twin of the "
             "module on the same batch (PairedStepTimer); a sample is one step, the spread that of the per-step "
-            "ratios (the first two and the last step of a run not counted)"
+            "ratios, the ratio their median (the first two and the last step of a run not counted)"
         )
     else:
         steps, repeats = ctx.pick(4, 12, 24), ctx.pick(1, 2, 6)  # six: one block's ratio varies by 10-30 % here
@@ -139,6 +139,7 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
             settings,
             notes=[note],
             warmup=0,
+            paired=settings["pairing"] == "step",
         )
     ]
 

@@ -74,11 +74,14 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
             TARGET,
             _settings(cfg, stage, bs, precision, runs, steps),
             notes=[
-                f"{runs} Trainer.fit run(s) of {steps} steps on in-memory batches, each Lightning step right after the "
-                "twin's plain step on the same batch; a sample is one step (the first two and the last of a run not "
-                "counted), the spread that of the per-step ratios"
+                (
+                    f"{runs} Trainer.fit run(s) of {steps} steps on in-memory batches, each Lightning step right after "
+                    "the twin's plain step on the same batch; a sample is one step (the first two and the last of a "
+                    "run not counted); the ratio is the median of the per-step ratios"
+                )
             ],
             warmup=2,
+            paired=True,
         )
     ]
 
@@ -106,10 +109,13 @@ def pairing_control(ctx: Context) -> list[dict[str, Any]]:
             None,
             _settings(cfg, stage, common.batch_size(batches[0]), precision, runs, steps),
             notes=[
-                "what the framework and end-to-end figures' step-by-step pairing resolves: its ratio's distance from "
-                "1 is a bias of the position in a pair, its spread the noise left in one pair"
+                (
+                    "what the framework and end-to-end figures' step-by-step pairing resolves: its ratio's distance "
+                    "from 1 is a bias of the position in a pair, its spread the noise left in one pair"
+                )
             ],
             warmup=2,
+            paired=True,
         )
     ]
 

@@ -91,7 +91,14 @@ def _target(fig: dict[str, Any]) -> str:
     met = fig.get("meets_target")
     mark = "met" if met else ("**not met**" if met is False else "–")
     r = fig.get("repeat_ratios")
-    if fig.get("target_within_spread") and r:
+    if r and r.get("ci_low") is not None:  # enough repeats for a 95 % interval of their median ratio
+        what = "the per-step ratios' median" if fig.get("paired") else "the per-repeat ratios' median"
+        interval = f"{_fmt(r['ci_low'])}–{_fmt(r['ci_high'])}"
+        if fig.get("target_within_ci"):
+            mark += f" (undecided: the 95 % interval of {what}, {interval}, spans it)"
+        else:
+            mark += f" (the 95 % interval of {what}: {interval})"
+    elif fig.get("target_within_spread") and r:
         mark += f" (undecided: the repeats' middle half, {_fmt(r['q1'])}–{_fmt(r['q3'])}, spans it)"
     return f"{'≤' if t['op'] == '<=' else '≥'} {t['value']}: {mark}"
 
@@ -219,9 +226,11 @@ def _figure_section(f: dict[str, Any]) -> list[str]:
     lines.append(f"- repeats: {f['repeats']}{warm}")
     r = f.get("repeat_ratios")
     if r and r["n"] > 1:
+        ci = r.get("ci_low")
+        interval = f", 95 % interval of the median {_fmt(ci)}–{_fmt(r['ci_high'])}" if ci is not None else ""
         lines.append(
             f"- the ratio of each repeat's two sides (measured next to each other): median {_fmt(r['median'])}, "
-            f"middle half {_fmt(r['q1'])}–{_fmt(r['q3'])} ({r['n']} repeats)"
+            f"middle half {_fmt(r['q1'])}–{_fmt(r['q3'])} ({r['n']} repeats{interval})"
         )
     for note in f.get("notes", []):
         lines.append(f"- {note}")
