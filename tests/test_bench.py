@@ -109,7 +109,10 @@ def _check_figure(fig):
     for key in ("a", "b"):
         assert {"label", "value", "unit"} <= set(fig[key])
         assert isinstance(fig[key]["value"], float)
-    assert fig["ratio"] == pytest.approx(fig["a"]["value"] / fig["b"]["value"], rel=1e-4)
+    if fig["paired"]:  # the median of the per-step ratios, each pair measured as one
+        assert fig["ratio"] == pytest.approx(fig["repeat_ratios"]["median"], rel=1e-4)
+    else:
+        assert fig["ratio"] == pytest.approx(fig["a"]["value"] / fig["b"]["value"], rel=1e-4)
     assert isinstance(fig["repeats"], int) and fig["repeats"] >= 1
     if "samples" in fig["a"]:
         assert len(fig["a"]["samples"]) == fig["repeats"]
