@@ -421,12 +421,19 @@ def lightning_block(
     """``steps`` training steps of ``module`` through ``Trainer.fit`` on ``batches`` (in memory, cycled): the
     milliseconds between consecutive batch starts, the first ``skip`` dropped. The Trainer's set-up (before the first
     batch) and tear-down (after the last batch starts) are outside the measured steps."""
-    timer = StepTimer()
+    return _fit_block(cfg, stage, module, batches, steps, root, StepTimer()).intervals_ms(skip)
+
+
+def _fit_block(
+    cfg: Any, stage: str, module: Any, batches: list[dict[str, Any]], steps: int, root: str, timer: Any
+) -> Any:
+    """``Trainer.fit`` of ``module`` for ``steps`` of ``batches`` with ``timer`` (a :class:`StepTimer`, kept out of
+    :attr:`StepTimer.instances`) as its one callback; returns the timer."""
     StepTimer.instances.remove(timer)
     trainer = make_trainer(cfg, stage, root, [timer], steps)
     with _quiet():
         trainer.fit(module, train_dataloaders=block_loader(batches, steps))
-    return timer.intervals_ms(skip)
+    return timer
 
 
 def paired_lightning_block(
@@ -435,11 +442,7 @@ def paired_lightning_block(
     """:func:`lightning_block` with a :class:`PairedStepTimer`: ``(lightning, plain)`` milliseconds per step, each
     Lightning step paired with the plain step of a twin of ``module`` on the same batch just before it."""
     timer = PairedStepTimer(precision_of(cfg, stage))
-    StepTimer.instances.remove(timer)
-    trainer = make_trainer(cfg, stage, root, [timer], steps)
-    with _quiet():
-        trainer.fit(module, train_dataloaders=block_loader(batches, steps))
-    return timer.pairs_ms(skip)
+    return _fit_block(cfg, stage, module, batches, steps, root, timer).pairs_ms(skip)
 
 
 def paired_plain_block(
