@@ -182,8 +182,8 @@ _MIRROR_3D = np.array([-1.0, 1.0, 1.0], dtype=np.float32)
 
 
 def _mirror_x(points: np.ndarray, image_width: int | np.ndarray) -> np.ndarray:
-    """``u → (W − 1) − u`` of ``(..., N, 2)`` points, rounded to float32 as a record stores them; ``image_width`` a
-    number or one per leading index (``(B,)`` for ``(B, N, 2)``)."""
+    """``u → (W − 1) − u`` of ``(..., N, 2)`` points, rounded to float32 as a record stores them; ``image_width``
+    a number or one per leading index (``(B,)`` for ``(B, N, 2)``)."""
     out = points.astype(np.float64)
     out[..., 0] = (np.asarray(image_width, dtype=np.float64)[..., None] - 1.0) - out[..., 0]
     return out.astype(np.float32)
@@ -605,9 +605,10 @@ class SampleBuilder:
 class SampleBatch(Sequence):
     """A collated batch (:meth:`SampleBuilder.batch`) seen as the sequence of its samples: ``batch[i]`` is sample
     ``i`` as :meth:`SampleBuilder.__call__` gives it (tensors are views of the batch's; a field with one value per
-    sample, a flag or the ``index``, a Python scalar, as ``default_collate`` stacks such scalars), and :attr:`collated` the batch itself, which :func:`collate_samples` hands on without
-    stacking anything again. The datasets' ``__getitems__`` return it, so a DataLoader with PyTorch's default
-    collation still gets a list-like of samples."""
+    sample, a flag or the ``index``, a Python scalar, as ``default_collate`` stacks such scalars), and
+    :attr:`collated` the batch itself, which :func:`collate_samples` hands on without stacking anything again. The
+    datasets' ``__getitems__`` return it, so a DataLoader with PyTorch's default collation still gets a list-like of
+    samples."""
 
     def __init__(self, collated: dict[str, Any]) -> None:
         self.collated = collated
