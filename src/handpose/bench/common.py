@@ -338,19 +338,8 @@ class PairedStepTimer(StepTimer):
     def on_train_batch_start(self, trainer: Any, pl_module: Any, batch: Any, batch_idx: int) -> None:
         super().on_train_batch_start(trainer, pl_module, batch, batch_idx)
         assert self.loop is not None, "PairedStepTimer: on_train_start was not called"
-        copied = {k: v.clone() if isinstance(v, Tensor) else v for k, v in batch.items()}
-        sync = sync_for(pl_module.device)
-        cpu_rng = torch.get_rng_state()
-        cuda_rng = torch.cuda.get_rng_state_all() if pl_module.device.type == "cuda" else None
-        start = time.perf_counter()
-        self.loop.step(copied, batch_idx)
-        if sync:
-            sync()
-        end = time.perf_counter()
-        torch.set_rng_state(cpu_rng)
-        if cuda_rng is not None:
-            torch.cuda.set_rng_state_all(cuda_rng)
-        self.plain.append((end - start) * 1e3)
+        ms, end = twin_step(self.loop, batch, batch_idx)
+        self.plain.append(ms)
         self.resumed.append(end)
 
     def pairs_ms(self, skip: int = 1) -> tuple[list[float], list[float]]:
@@ -359,6 +348,24 @@ class PairedStepTimer(StepTimer):
         (no next start to end it)."""
         run = [(b - a) * 1e3 for a, b in zip(self.resumed, self.stamps[1:])]
         return run[skip:], self.plain[: len(run)][skip:]
+
+
+def twin_step(loop: PlainLoop, batch: dict[str, Any], batch_idx: int) -> tuple[float, float]:
+    """One step of ``loop`` (a twin of the measured module) on a copy of ``batch``, leaving the random-number state
+    as it found it: ``(milliseconds, perf_counter at its end)``, the device synchronised before the end is read."""
+    copied = {k: v.clone() if isinstance(v, Tensor) else v for k, v in batch.items()}
+    sync = sync_for(loop.device)
+    cpu_rng = torch.get_rng_state()
+    cuda_rng = torch.cuda.get_rng_state_all() if loop.device.type == "cuda" else None
+    start = time.perf_counter()
+    loop.step(copied, batch_idx)
+    if sync:
+        sync()
+    end = time.perf_counter()
+    torch.set_rng_state(cpu_rng)
+    if cuda_rng is not None:
+        torch.cuda.set_rng_state_all(cuda_rng)
+    return (end - start) * 1e3, end
 
 
 class ListDataset(torch.utils.data.Dataset):
@@ -448,8 +455,8 @@ def paired_lightning_block(
 def paired_plain_block(
     loop: PlainLoop, batches: list[dict[str, Any]], steps: int, skip: int = 2
 ) -> tuple[list[float], list[float]]:
-    """The pairing's own control: ``loop`` on ``batches`` with a twin's plain step before each of its steps, timed
-    as :class:`PairedStepTimer` times a run. Both sides run the same code, so their per-step ratio is 1 up to what
+    """The pairing's own control: ``loop`` on ``batches`` with a twin's plain step (:func:`twin_step`) before each
+    of its steps, timed as :class:`PairedStepTimer` times a run. Both sides run the same code, so their per-step ratio is 1 up to what
     the pairing itself resolves. Returns ``(host, twin)`` milliseconds per step, ``skip`` leading pairs dropped."""
     import copy
 
@@ -460,18 +467,24 @@ def paired_plain_block(
     host_ms: list[float] = []
     twin_ms: list[float] = []
     for i, batch in enumerate(block_loader(batches, steps)):
-        copied = {k: v.clone() if isinstance(v, Tensor) else v for k, v in batch.items()}
-        start = time.perf_counter()
-        twin.step(copied, i)
-        if sync:
-            sync()
-        middle = time.perf_counter()
+        ms, middle = twin_step(twin, batch, i)
         loop.step(batch, i)
         if sync:
             sync()
         host_ms.append((time.perf_counter() - middle) * 1e3)
-        twin_ms.append((middle - start) * 1e3)
+        twin_ms.append(ms)
     return host_ms[skip:], twin_ms[skip:]
+
+
+def joined_pairs(runs: int, block: Any) -> tuple[list[float], list[float]]:
+    """``block()`` → ``(a_ms, b_ms)`` pairs of one run, ``runs`` times, the runs' pairs joined in order."""
+    a: list[float] = []
+    b: list[float] = []
+    for _ in range(runs):
+        x, y = block()
+        a += x
+        b += y
+    return a, b
 
 
 def write_script_json(path: Any, overrides: list[str], results: dict[str, Any], **settings: Any) -> None:

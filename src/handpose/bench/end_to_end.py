@@ -74,12 +74,10 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
     if workers == 0:
         # one or two runs of a few dozen batches (within the first epoch: no validation between two steps)
         steps, runs = ctx.pick(5, 14, 36), ctx.pick(1, 1, 2)
-        run_ms: list[float] = []
-        plain_ms: list[float] = []
-        for i in range(runs):
-            r, p = paired_run_steps(ctx, stage, steps, f"paired{i}")
-            run_ms += r
-            plain_ms += p
+        count = iter(range(runs))
+        run_ms, plain_ms = common.joined_pairs(
+            runs, lambda: paired_run_steps(ctx, stage, steps, f"paired{next(count)}")
+        )
         bs = int(cfg.data.batch_size)
         times = {"train": run_ms, "plain": plain_ms}
         repeats = len(run_ms)

@@ -23,18 +23,6 @@ from handpose.bench.core import Context, Unit, figure, timed_side
 TARGET = ("<=", 1.05)
 
 
-def _paired(ctx: Context, block: Any) -> tuple[list[float], list[float], int, int]:
-    """``block()`` → ``(a_ms, b_ms)``, run once (twice with ``--full``) and joined."""
-    runs = ctx.pick(1, 1, 2)
-    a: list[float] = []
-    b: list[float] = []
-    for _ in range(runs):
-        x, y = block()
-        a += x
-        b += y
-    return a, b, runs, len(a)
-
-
 def _settings(cfg: Any, stage: str, batch: int, precision: str, runs: int, steps: int) -> dict[str, Any]:
     return {
         "stage": stage,
@@ -57,8 +45,9 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
     with common.quiet():
         module = common.build_stage(cfg, stage)
     root = str(ctx.work_dir / f"framework-{stage}")
-    lightning, plain, runs, pairs = _paired(
-        ctx, lambda: common.paired_lightning_block(cfg, stage, module, batches, steps, root)
+    runs = ctx.pick(1, 1, 2)
+    lightning, plain = common.joined_pairs(
+        runs, lambda: common.paired_lightning_block(cfg, stage, module, batches, steps, root)
     )
     bs = common.batch_size(batches[0])
     return [
@@ -68,7 +57,7 @@ def run_stage(ctx: Context, stage: str) -> list[dict[str, Any]]:
             f"stage {stage}: Lightning training step vs plain PyTorch loop",
             timed_side("Lightning Trainer.fit", lightning, "ms/step"),
             timed_side("plain PyTorch loop (a twin of the module, in step)", plain, "ms/step"),
-            pairs,
+            len(lightning),
             "Lightning time / plain-loop time per training step",
             "lower",
             TARGET,
@@ -95,7 +84,8 @@ def pairing_control(ctx: Context) -> list[dict[str, Any]]:
     with common.quiet():
         module = common.build_stage(cfg, stage)
     loop = common.PlainLoop(module, precision)
-    host, twin, runs, pairs = _paired(ctx, lambda: common.paired_plain_block(loop, batches, steps))
+    runs = ctx.pick(1, 1, 2)
+    host, twin = common.joined_pairs(runs, lambda: common.paired_plain_block(loop, batches, steps))
     return [
         figure(
             ctx,
@@ -103,7 +93,7 @@ def pairing_control(ctx: Context) -> list[dict[str, Any]]:
             "the pairing's control: a plain loop vs its twin stepping before it (the same code on both sides)",
             timed_side("plain loop (the host)", host, "ms/step"),
             timed_side("plain loop (the twin, one step before each of the host's)", twin, "ms/step"),
-            pairs,
+            len(host),
             "host time / twin time per training step (1 if the pairing is fair)",
             "none",
             None,
