@@ -23,6 +23,10 @@ deformation: gcn
 # The frame the deformation works in: camera (the prior's output as it is) or hand (turned by the prior's global
 # rotation, so an offset fixed on the hand is one set of numbers for every view). The paper does not say.
 deformation_frame: camera
+# Encoder stages (layer1 ... layer4) whose maps the deformation also reads at each joint, where the prior puts it
+# in the crop (pixel-aligned features, not in the paper: its Eq. 5 gives every node the same global feature); [] =
+# the paper's input.
+joint_features: []
 deformation_options:
   hidden: 128
   num_blocks: 4

@@ -9,6 +9,7 @@
 # conf/trainer/default.yaml).
 model:
   rotation: 6d             # the regressor outputs MANO's global rotation (the default reads it from joints read out)
+  joint_features: []       # the global feature only at every node (Eq. 5), no features read at the joints
   deformation_options:
     feature_reduce: null   # F (the encoder's pooled feature) itself at every node, as Eq. 5
 stage:

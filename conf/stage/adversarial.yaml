@@ -34,6 +34,7 @@ module:
   detach_prior: false
   deformation_lr: null   # null = lr (the paper: one rate for the whole generator)
   deformation_frame: ${model.deformation_frame}
+  joint_features: ${model.joint_features}
   critic: ${model.critic}
   critic_options: ${model.critic_options}
   lambda_wass: ${loss.lambda_wass}

@@ -31,6 +31,7 @@ module:
   detach_prior: false
   deformation_lr: null   # null = lr (the paper: one rate for the whole generator)
   deformation_frame: ${model.deformation_frame}
+  joint_features: ${model.joint_features}
 # Overrides merged onto the trainer config for this stage.
 trainer:
   max_epochs: 2   # departure: the paper trains 100 epochs (paper_resnet50 does); the CPU default splits 20 + 2 + 2

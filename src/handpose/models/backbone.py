@@ -9,6 +9,14 @@ from torch import Tensor, nn
 from handpose.models.conv import DEFAULT_MAX_POSITIONS, use_small_map_wgrad
 
 FEATURE_DIMS = {"resnet18": 512, "resnet34": 512, "resnet50": 2048}
+#: The residual stages whose output maps :meth:`ResNetEncoder.forward_maps` can return, in order.
+MAP_LAYERS = ("layer1", "layer2", "layer3", "layer4")
+#: Channels of each stage's output map (BasicBlock ResNets; the Bottleneck ResNet-50 has 4×), strides 4, 8, 16, 32.
+MAP_CHANNELS = {
+    "resnet18": dict(zip(MAP_LAYERS, (64, 128, 256, 512))),
+    "resnet34": dict(zip(MAP_LAYERS, (64, 128, 256, 512))),
+    "resnet50": dict(zip(MAP_LAYERS, (256, 512, 1024, 2048))),
+}
 
 
 class ResNetEncoder(nn.Module):
@@ -40,7 +48,24 @@ class ResNetEncoder(nn.Module):
         net.fc = nn.Identity()
         use_small_map_wgrad(net, small_map_wgrad)
         self.net = net
+        self.name = name
         self.feature_dim = FEATURE_DIMS[name]
 
     def forward(self, image: Tensor) -> Tensor:
         return self.net(image)
+
+    def forward_maps(self, image: Tensor, layers: tuple[str, ...]) -> tuple[Tensor, dict[str, Tensor]]:
+        """The global feature ``(B, F)`` and the output maps ``(B, C, h, w)`` of the residual stages ``layers``
+        (names from :data:`MAP_LAYERS`): torchvision's ResNet forward written out, the same operations in the same
+        order, so the feature is the one :meth:`forward` returns."""
+        unknown = [name for name in layers if name not in MAP_LAYERS]
+        if unknown:
+            raise ValueError(f"ResNetEncoder.forward_maps: unknown layers {unknown}; expected names from {MAP_LAYERS}")
+        net = self.net
+        x = net.maxpool(net.relu(net.bn1(net.conv1(image))))
+        maps = {}
+        for name in MAP_LAYERS:
+            x = getattr(net, name)(x)
+            if name in layers:
+                maps[name] = x
+        return net.fc(torch.flatten(net.avgpool(x), 1)), maps

@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from handpose.errors import ConfigError
@@ -18,6 +19,37 @@ from handpose.models.graph import GraphConv, GraphResBlock, NodeNorm, make_activ
 from handpose.utils.schema import select_options
 
 DEFORMATION_KINDS = ("gcn", "fc")
+
+
+def sample_at_joints(maps: list[torch.Tensor], joints2d: torch.Tensor, image_size: int) -> torch.Tensor:
+    """Each map's features at each joint: ``(B, 21, ΣC)`` from maps ``(B, C, h, w)`` of a square ``image_size`` px
+    crop and joints ``(B, 21, 2)`` in that crop's pixels (pixel centres at integers, the image spanning
+    ``[−0.5, S − 0.5)``).
+
+    Bilinear, with the map taken to cover the crop (a map cell ``k`` of ``w`` is centred on crop pixel
+    ``(k + 0.5) · S / w − 0.5``), ``grid_sample`` with ``align_corners=False`` and ``border`` padding: a joint
+    outside the crop reads the nearest edge. Computed in float32; the sampling positions carry no gradient (they
+    are where the prior puts the joints, not something the deformation's loss should move).
+    """
+    grid = ((2.0 * joints2d.detach().float() + 1.0) / float(image_size) - 1.0)[:, :, None, :]
+    parts = [
+        F.grid_sample(m.float(), grid, mode="bilinear", padding_mode="border", align_corners=False)[..., 0].mT
+        for m in maps
+    ]
+    return torch.cat(parts, dim=-1)
+
+
+def _check_joint_features(name: str, joint_features: torch.Tensor | None, batch: int, dim: int) -> None:
+    if dim == 0:
+        if joint_features is not None:
+            raise ValueError(f"{name}: joint_features given to a module built with joint_feature_dim=0")
+        return
+    if joint_features is None or tuple(joint_features.shape) != (batch, skeleton.NUM_JOINTS, dim):
+        got = None if joint_features is None else tuple(joint_features.shape)
+        raise ValueError(
+            f"{name}: joint_features must be (B, {skeleton.NUM_JOINTS}, joint_feature_dim) = "
+            f"({batch}, {skeleton.NUM_JOINTS}, {dim}), got {got}"
+        )
 
 
 def _check_inputs(name: str, prior_joints: torch.Tensor, features: torch.Tensor, feature_dim: int) -> None:
@@ -70,9 +102,15 @@ class DeformationGCN(nn.Module):
             layer details); the same limit is why SemGCN learns a weight per edge and the Modulated GCN a
             modulation vector per node (Zhao et al., CVPR 2019; Zou & Tang, ICCV 2021). Measured on this
             project's benchmark it did not help (docs/benchmark.md); off by default.
+        joint_feature_dim: width C of per-joint image features (``joint_features`` of :meth:`forward`: the encoder's
+            maps sampled where the prior puts each joint, :func:`sample_at_joints`), or 0 for none (the paper's
+            Eq. 5 gives every node the same global feature). Set by the stage from ``model.joint_features``.
+        joint_feature_reduce: width of the linear map (shared by the nodes) that each joint's features pass through
+            before they join its node's input.
 
     Shapes:
-        ``forward(prior_joints (B, 21, 3) mm, features (B, F)) → delta (B, 21, 3) mm``.
+        ``forward(prior_joints (B, 21, 3) mm, features (B, F), joint_features (B, 21, C) or None) → delta
+        (B, 21, 3) mm``.
     """
 
     def __init__(
@@ -88,6 +126,8 @@ class DeformationGCN(nn.Module):
         activation: str = "relu",
         output_norm: bool = True,
         node_identity: bool = False,
+        joint_feature_dim: int = 0,
+        joint_feature_reduce: int = 64,
     ) -> None:
         super().__init__()
         if num_blocks < 1:
@@ -106,6 +146,11 @@ class DeformationGCN(nn.Module):
         if self.node_identity:  # a fixed one-hot per joint: the first layer's weights on it are the learnable part
             self.register_buffer("node_ids", torch.eye(skeleton.NUM_JOINTS), persistent=False)
             node_in += skeleton.NUM_JOINTS
+        self.joint_feature_dim = _joint_width("DeformationGCN", joint_feature_dim, joint_feature_reduce)
+        self.joint_reduce: nn.Module | None = None
+        if self.joint_feature_dim:
+            self.joint_reduce = nn.Linear(self.joint_feature_dim, joint_feature_reduce)
+            node_in += joint_feature_reduce
         widths = [node_in] + [hidden] * num_blocks
         self.blocks = nn.Sequential(
             *(
@@ -120,14 +165,20 @@ class DeformationGCN(nn.Module):
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
-    def forward(self, prior_joints: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """Δ ``(B, 21, 3)`` mm from prior joints ``(B, 21, 3)`` mm and image features ``(B, F)``."""
+    def forward(
+        self, prior_joints: torch.Tensor, features: torch.Tensor, joint_features: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Δ ``(B, 21, 3)`` mm from prior joints ``(B, 21, 3)`` mm, image features ``(B, F)`` and, when the module
+        has ``joint_feature_dim``, per-joint features ``(B, 21, C)``."""
         _check_inputs("DeformationGCN", prior_joints, features, self.feature_dim)
-        f = self.feature_reduce(features)
         b = prior_joints.shape[0]
+        _check_joint_features("DeformationGCN", joint_features, b, self.joint_feature_dim)
+        f = self.feature_reduce(features)
         parts = [prior_joints / self.coord_scale_mm, f[:, None, :].expand(-1, skeleton.NUM_JOINTS, -1)]
         if self.node_identity:
             parts.append(self.node_ids.to(f.dtype)[None].expand(b, -1, -1))
+        if self.joint_reduce is not None:
+            parts.append(self.joint_reduce(joint_features).to(f.dtype))
         nodes = torch.cat(parts, dim=-1)
         return self.head(self.output_norm(self.blocks(nodes))) * self.coord_scale_mm
 
@@ -149,9 +200,13 @@ class DeformationFC(nn.Module):
         norm: ``"none"`` (a plain MLP), ``"layer"`` or ``"batch"`` (BatchNorm1d needs training batches of ≥ 2).
         dropout: dropout after each hidden activation.
         activation: activation of the hidden layers.
+        joint_feature_dim: width C of per-joint image features (as for :class:`DeformationGCN`), or 0 for none.
+        joint_feature_reduce: each joint's features pass through one shared ``Linear(C, joint_feature_reduce)``;
+            the 21 results join the input vector.
 
     Shapes:
-        ``forward(prior_joints (B, 21, 3) mm, features (B, F)) → delta (B, 21, 3) mm``.
+        ``forward(prior_joints (B, 21, 3) mm, features (B, F), joint_features (B, 21, C) or None) → delta
+        (B, 21, 3) mm``.
     """
 
     def __init__(
@@ -164,6 +219,8 @@ class DeformationFC(nn.Module):
         norm: str = "none",
         dropout: float = 0.0,
         activation: str = "relu",
+        joint_feature_dim: int = 0,
+        joint_feature_reduce: int = 64,
     ) -> None:
         super().__init__()
         if num_layers < 2:
@@ -179,6 +236,11 @@ class DeformationFC(nn.Module):
             nn.Linear(feature_dim, feature_reduce) if feature_reduce is not None else nn.Identity()
         )
         width = 3 * skeleton.NUM_JOINTS + (feature_reduce if feature_reduce is not None else feature_dim)
+        self.joint_feature_dim = _joint_width("DeformationFC", joint_feature_dim, joint_feature_reduce)
+        self.joint_reduce: nn.Module | None = None
+        if self.joint_feature_dim:
+            self.joint_reduce = nn.Linear(self.joint_feature_dim, joint_feature_reduce)
+            width += skeleton.NUM_JOINTS * joint_feature_reduce
         layers: list[nn.Module] = []
         for _ in range(num_layers - 1):
             layers += [
@@ -193,12 +255,29 @@ class DeformationFC(nn.Module):
         nn.init.zeros_(self.head.weight)
         nn.init.zeros_(self.head.bias)
 
-    def forward(self, prior_joints: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """Δ ``(B, 21, 3)`` mm from prior joints ``(B, 21, 3)`` mm and image features ``(B, F)``."""
+    def forward(
+        self, prior_joints: torch.Tensor, features: torch.Tensor, joint_features: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Δ ``(B, 21, 3)`` mm from prior joints ``(B, 21, 3)`` mm, image features ``(B, F)`` and, when the module
+        has ``joint_feature_dim``, per-joint features ``(B, 21, C)``."""
         _check_inputs("DeformationFC", prior_joints, features, self.feature_dim)
-        x = torch.cat([prior_joints.flatten(1) / self.coord_scale_mm, self.feature_reduce(features)], dim=-1)
+        _check_joint_features("DeformationFC", joint_features, prior_joints.shape[0], self.joint_feature_dim)
+        f = self.feature_reduce(features)
+        parts = [prior_joints.flatten(1) / self.coord_scale_mm, f]
+        if self.joint_reduce is not None:
+            parts.append(self.joint_reduce(joint_features).flatten(1).to(f.dtype))
+        x = torch.cat(parts, dim=-1)
         delta = self.head(self.mlp(x)) * self.coord_scale_mm
         return delta.view(-1, skeleton.NUM_JOINTS, 3)
+
+
+def _joint_width(name: str, joint_feature_dim: int, joint_feature_reduce: int) -> int:
+    if joint_feature_dim < 0 or (joint_feature_dim and joint_feature_reduce < 1):
+        raise ValueError(
+            f"{name}: joint_feature_dim must be ≥ 0 and joint_feature_reduce ≥ 1, got {joint_feature_dim}, "
+            f"{joint_feature_reduce}"
+        )
+    return int(joint_feature_dim)
 
 
 #: The deformation classes by kind (``model.deformation``).
@@ -206,7 +285,7 @@ DEFORMATION_CLASSES: dict[str, type[nn.Module]] = {"gcn": DeformationGCN, "fc": 
 
 
 def build_deformation(
-    kind: str, feature_dim: int, *, options_key: str = "deformation_options", **kwargs: Any
+    kind: str, feature_dim: int, *, options_key: str = "deformation_options", joint_feature_dim: int = 0, **kwargs: Any
 ) -> nn.Module:
     """The deformation module by name: ``"gcn"`` → ``DeformationGCN``, ``"fc"`` → ``DeformationFC``.
 
@@ -220,5 +299,5 @@ def build_deformation(
             f"build_deformation: kind must be one of {DEFORMATION_KINDS}, got {kind!r} "
             "(the deformation kind in the model config; 'fc' is the FC ablation)"
         )
-    options = select_options(kwargs, DEFORMATION_CLASSES, kind, options_key, fixed=("feature_dim",))
-    return DEFORMATION_CLASSES[kind](feature_dim, **options)
+    options = select_options(kwargs, DEFORMATION_CLASSES, kind, options_key, fixed=("feature_dim", "joint_feature_dim"))
+    return DEFORMATION_CLASSES[kind](feature_dim, joint_feature_dim=joint_feature_dim, **options)

@@ -24,7 +24,8 @@ class PriorOutput:
     """``joints3d`` (B, 21, 3) mm root-relative; ``joints2d`` (B, 21, 2) crop px; ``vertices`` (B, V, 3) mm
     root-relative; ``features`` (B, F); MANO parameters ``global_orient`` (B, 3, 3), ``hand_pose`` (B, P),
     ``betas`` (B, 10); ``camera`` (B, 3) = (s px/mm, tx px, ty px); ``readout`` (B, 21, 3) mm root-relative: the
-    joints the regressor reads out directly with ``rotation="readout"`` (None otherwise)."""
+    joints the regressor reads out directly with ``rotation="readout"`` (None otherwise); ``feature_maps``: the
+    encoder's stage output maps ``(B, C, h, w)`` named by :attr:`PriorNet.map_layers` (None when it names none)."""
 
     joints3d: Tensor
     joints2d: Tensor
@@ -35,6 +36,7 @@ class PriorOutput:
     betas: Tensor
     camera: Tensor
     readout: Tensor | None = None
+    feature_maps: dict[str, Tensor] | None = None
 
 
 def weak_perspective(joints3d: Tensor, camera: Tensor) -> Tensor:
@@ -149,13 +151,20 @@ class PriorNet(nn.Module):
         self.regressor = ManoRegressor(self.encoder.feature_dim, hand_model.pose_dim, head_hidden, dropout, rotation,
                                        template)  # fmt: skip
         self.image_size, self.camera_scale = image_size, camera_scale
+        #: Encoder stages (``"layer1"`` … ``"layer4"``) whose output maps the forward pass also returns
+        #: (``PriorOutput.feature_maps``); a stage whose deformation samples them at the joints sets it.
+        self.map_layers: tuple[str, ...] = ()
 
     @property
     def feature_dim(self) -> int:
         return self.encoder.feature_dim
 
     def forward(self, image: Tensor) -> PriorOutput:
-        features = self.encoder(image)
+        maps = None
+        if self.map_layers:
+            features, maps = self.encoder.forward_maps(image, self.map_layers)
+        else:
+            features = self.encoder(image)
         rot, hand_pose, betas, cam, readout = self.regressor(features)
         out = self.hand_model(rot, hand_pose, betas)
         root = out.joints[:, :1]
@@ -165,4 +174,4 @@ class PriorNet(nn.Module):
         trans = centre * (1.0 + cam[:, 1:3])
         camera = torch.cat([scale, trans], dim=1)
         joints2d = weak_perspective(joints3d, camera)
-        return PriorOutput(joints3d, joints2d, vertices, features.float(), rot, hand_pose, betas, camera, readout)
+        return PriorOutput(joints3d, joints2d, vertices, features.float(), rot, hand_pose, betas, camera, readout, maps)

@@ -8,7 +8,8 @@ import torch
 from torch import Tensor
 
 from handpose.errors import ConfigError
-from handpose.models.deformation import build_deformation
+from handpose.models.backbone import MAP_CHANNELS, MAP_LAYERS
+from handpose.models.deformation import build_deformation, sample_at_joints
 from handpose.models.prior import weak_perspective
 from handpose.stages.base import EvalMetrics, HandPoseStage, Prediction, adam
 
@@ -41,6 +42,13 @@ class GeneratorStage(HandPoseStage):
             hand (a keypoint convention, a bone's proportion) is then the same numbers for every view, and the
             deformation need not infer the hand's orientation to make it. The paper does not say which frame its
             GCN works in.
+        joint_features: encoder stages (``"layer1"`` … ``"layer4"``, ``model.joint_features``) whose output maps are
+            sampled where the prior puts each joint (its 2D joints in the crop, bilinear:
+            :func:`~handpose.models.deformation.sample_at_joints`) and given to the deformation beside the global
+            feature: each node then sees the image around its own joint. Not in the paper, whose Eq. 5 gives every
+            node the same global feature F; pixel-aligned features of this kind are how later refinement networks
+            read local evidence (PyMAF's mesh-aligned features, Zhang et al., ICCV 2021; HandOccNet, Park et al.,
+            CVPR 2022). Empty (the default): the paper's input.
     """
 
     stage_name = "generator"
@@ -54,6 +62,7 @@ class GeneratorStage(HandPoseStage):
         detach_prior: bool = False,
         deformation_lr: float | None = None,
         deformation_frame: str = "camera",
+        joint_features: list[str] | tuple[str, ...] | None = None,
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
@@ -62,11 +71,25 @@ class GeneratorStage(HandPoseStage):
                 f"stage.{self.stage_name}.module.deformation_frame={deformation_frame!r}: expected one of "
                 f"{list(DEFORMATION_FRAMES)} (set it with model.deformation_frame)"
             )
+        layers = tuple(joint_features or ())
+        unknown = [name for name in layers if name not in MAP_LAYERS]
+        if unknown or len(set(layers)) != len(layers):
+            raise ConfigError(
+                f"stage.{self.stage_name}.module.joint_features={list(layers)}: expected distinct names from "
+                f"{list(MAP_LAYERS)} (the encoder's residual stages; set it with model.joint_features, [] for none)"
+            )
         self.save_hyperparameters()
+        self.prior.map_layers = layers
+        joint_dim = sum(MAP_CHANNELS[self.prior.encoder.name][name] for name in layers)
+        key = f"stage.{self.stage_name}.module.deformation_options"
+        if "joint_feature_dim" in (deformation_options or {}):
+            raise ConfigError(
+                f"{key}.joint_feature_dim: the stage sets it from the encoder stages of model.joint_features; remove it "
+                "and name the stages there (e.g. model.joint_features=[layer3])"
+            )
         self.deform = build_deformation(
-            deformation, self.prior.feature_dim, options_key=f"stage.{self.stage_name}.module.deformation_options",
-            **(deformation_options or {}),
-        )  # fmt: skip
+            deformation, self.prior.feature_dim, options_key=key, joint_feature_dim=joint_dim, **(deformation_options or {})
+        )
         if freeze_prior:
             self.prior.requires_grad_(False)  # and so out of generator_parameters(), i.e. out of the optimiser
             self.prior.eval()
@@ -93,12 +116,17 @@ class GeneratorStage(HandPoseStage):
     def forward(self, image: Tensor) -> Prediction:
         prior = self.prior(image)
         p = prior.joints3d.detach() if self.hparams.detach_prior else prior.joints3d
+        local: tuple[Tensor, ...] = ()  # the per-joint features, when the deformation reads any
+        if self.prior.map_layers:
+            maps = [prior.feature_maps[name] for name in self.prior.map_layers]
+            maps = [m.detach() for m in maps] if self.hparams.detach_prior else maps
+            local = (sample_at_joints(maps, prior.joints2d, self.prior.image_size),)
         if self.hparams.get("deformation_frame", "camera") == "hand":
             rot = prior.global_orient.detach() if self.hparams.detach_prior else prior.global_orient
             rot = rot.to(p.dtype)
-            delta = self.deform(p @ rot, prior.features).to(p.dtype) @ rot.mT
+            delta = self.deform(p @ rot, prior.features, *local).to(p.dtype) @ rot.mT
         else:
-            delta = self.deform(p, prior.features)
+            delta = self.deform(p, prior.features, *local)
         joints3d = prior.joints3d + delta.float()
         joints3d = joints3d - joints3d[:, :1]  # stays root-relative even if Δ moves the wrist
         return Prediction(joints3d, weak_perspective(joints3d, prior.camera), prior)
