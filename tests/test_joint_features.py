@@ -31,7 +31,7 @@ def test_the_maps_pass_gives_the_encoders_feature_and_each_stages_map(name):
 def test_sampling_reads_each_cell_at_its_centre_and_blends_between_them():
     """A 4 × 4 map over a 64 px crop: cell (r, c) is centred on crop pixel ((c + ½) · 16 − ½, (r + ½) · 16 − ½)."""
     grid = torch.arange(16.0).view(1, 1, 4, 4)
-    centre = lambda k: (k + 0.5) * 16 - 0.5  # noqa: E731
+    centre = lambda k: (k + 0.5) * 16 - 0.5
     points = [(centre(c), centre(r)) for r in range(4) for c in range(4)]  # every cell centre, row by row
     points += [(centre(0.5), centre(0)), (centre(1), centre(2.5)), (-20.0, centre(3)), (100.0, -50.0), (31.5, 31.5)]
     joints = torch.tensor(points)[None]
@@ -61,7 +61,12 @@ def test_a_deformation_fits_offsets_that_only_the_joint_features_carry(cls):
 
     def data(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         c = torch.randn(n, 21, 1, generator=gen)
-        return torch.randn(n, 21, 3, generator=gen) * 30, torch.randn(n, 16, generator=gen), c, 20.0 * c.expand(-1, -1, 3)
+        return (
+            torch.randn(n, 21, 3, generator=gen) * 30,
+            torch.randn(n, 16, generator=gen),
+            c,
+            20.0 * c.expand(-1, -1, 3),
+        )
 
     def fit(with_joint: bool) -> float:
         torch.manual_seed(0)
@@ -86,7 +91,9 @@ def test_a_deformation_fits_offsets_that_only_the_joint_features_carry(cls):
 def test_a_deformation_checks_its_joint_features():
     net = DeformationGCN(16, hidden=16, num_blocks=1, feature_reduce=8, joint_feature_dim=5)
     x, f = torch.zeros(2, 21, 3), torch.zeros(2, 16)
-    with pytest.raises(ValueError, match=r"joint_features must be \(B, 21, joint_feature_dim\) = \(2, 21, 5\), got None"):
+    with pytest.raises(
+        ValueError, match=r"joint_features must be \(B, 21, joint_feature_dim\) = \(2, 21, 5\), got None"
+    ):
         net(x, f)
     with pytest.raises(ValueError, match=r"got \(2, 21, 4\)"):
         net(x, f, torch.zeros(2, 21, 4))
@@ -94,7 +101,9 @@ def test_a_deformation_checks_its_joint_features():
     with pytest.raises(ValueError, match="joint_feature_dim=0"):
         plain(x, f, torch.zeros(2, 21, 5))
     options = {**SMALL["deformation_options"], "joint_feature_dim": 3}
-    with pytest.raises(ConfigError, match=r"deformation_options.joint_feature_dim: the stage sets it.*model.joint_features"):
+    with pytest.raises(
+        ConfigError, match=r"deformation_options.joint_feature_dim: the stage sets it.*model.joint_features"
+    ):
         GeneratorStage(**{**SMALL, "deformation_options": options})
 
 

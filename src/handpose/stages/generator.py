@@ -88,7 +88,11 @@ class GeneratorStage(HandPoseStage):
                 "and name the stages there (e.g. model.joint_features=[layer3])"
             )
         self.deform = build_deformation(
-            deformation, self.prior.feature_dim, options_key=key, joint_feature_dim=joint_dim, **(deformation_options or {})
+            deformation,
+            self.prior.feature_dim,
+            options_key=key,
+            joint_feature_dim=joint_dim,
+            **(deformation_options or {}),
         )
         if freeze_prior:
             self.prior.requires_grad_(False)  # and so out of generator_parameters(), i.e. out of the optimiser
