@@ -69,6 +69,34 @@ def test_graph_conv_matches_hand_written_reference(mode):
     )
 
 
+@pytest.mark.parametrize("mode", ["symmetric", "row"])
+def test_a_self_weight_acts_on_the_self_loops_alone(mode):
+    """``self_weight``: ``D X W_self + (Â − D) X W + b`` against the hand-written loop; with ``W_self = W`` it is
+    Kipf's layer; with ``W = 0`` each node's output is its own input alone, scaled by its self-loop's weight."""
+    layer = GraphConv(5, 7, adjacency=mode, self_weight=True).double()
+    with torch.no_grad():
+        layer.bias.normal_()
+    x = torch.randn(3, 21, 5, dtype=torch.float64)
+    w, w_self, b = layer.weight.detach(), layer.weight_self.detach(), layer.bias.detach()
+    deg = [len(n) + 1 for n in _neighbours_from_parents()]
+    own = 1.0 / torch.tensor(deg, dtype=torch.float64)[:, None]  # Â's diagonal, symmetric and row alike
+    # the reference layer with W on every edge, minus its self-loop term, plus the self-loop term with W_self
+    want = _reference_graph_conv(x, w, b, mode) - own * (x @ w) + own * (x @ w_self)
+    torch.testing.assert_close(layer(x), want, rtol=1e-6, atol=1e-6)
+    kipf = GraphConv(5, 7, adjacency=mode).double()
+    with torch.no_grad():
+        kipf.weight.copy_(w)
+        kipf.bias.copy_(b)
+        layer.weight_self.copy_(w)
+    torch.testing.assert_close(layer(x), kipf(x), rtol=1e-6, atol=1e-6)
+    with torch.no_grad():
+        layer.weight.zero_()
+    y = layer(x)
+    x2 = x.clone()
+    x2[:, 1:] = torch.randn_like(x2[:, 1:])  # every node but the wrist changed: the wrist's output is not
+    torch.testing.assert_close(layer(x2)[:, 0], y[:, 0], rtol=0, atol=0)
+
+
 def test_normalisations_as_specified():
     # Â is float32 (from the skeleton module): tolerances are float32-level.
     sym = GraphConv(1, 1, adjacency="symmetric").adj.double()

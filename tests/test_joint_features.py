@@ -50,13 +50,16 @@ def test_sampling_carries_gradients_to_the_maps_not_to_the_positions():
     assert joints.grad is None
 
 
-@pytest.mark.parametrize("cls", [DeformationGCN, DeformationFC])
-def test_a_deformation_fits_offsets_that_only_the_joint_features_carry(cls):
+@pytest.mark.parametrize(
+    "cls, options", [(DeformationGCN, {}), (DeformationGCN, {"self_weight": True}), (DeformationFC, {})]
+)
+def test_a_deformation_fits_offsets_that_only_the_joint_features_carry(cls, options):
     """Target Δ_j = 20 mm · c_j, c_j a random per-sample, per-joint value given only as joint j's feature: the module
     with the feature learns it, the same module without it (prior joints and global feature alike random) cannot.
-    The FC, which knows each input's joint, learns nearly all of it; the GCN's graph convolutions blend every node's
-    output with its neighbours' (Â h W in every layer), so it keeps part of the error (0.48 of the offset measured,
-    0.12 for the FC; without the feature both stay at 1.00)."""
+    The FC, which knows each input's joint, learns nearly all of it; Kipf's graph convolutions blend every node's
+    output with its neighbours' (Â h W in every layer), so the plain GCN keeps part of the error, and with its own
+    weight for the self-loops (``self_weight``) it does not (measured: 0.48 of the offset left, 0.05 with
+    ``self_weight``, 0.12 for the FC; without the feature all stay at 1.00)."""
     gen = torch.Generator().manual_seed(0)
 
     def data(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -71,7 +74,7 @@ def test_a_deformation_fits_offsets_that_only_the_joint_features_carry(cls):
     def fit(with_joint: bool) -> float:
         torch.manual_seed(0)
         kwargs = {"hidden": 64, "feature_reduce": 8, "joint_feature_reduce": 8, "norm": "none"}
-        kwargs |= {"num_blocks": 2} if cls is DeformationGCN else {"num_layers": 3}
+        kwargs |= ({"num_blocks": 2} if cls is DeformationGCN else {"num_layers": 3}) | options
         net = cls(16, joint_feature_dim=1 if with_joint else 0, **kwargs)
         opt = torch.optim.Adam(net.parameters(), lr=3e-3)
         for _ in range(300):
@@ -84,7 +87,7 @@ def test_a_deformation_fits_offsets_that_only_the_joint_features_carry(cls):
         with torch.no_grad():
             return float((net(x, f, c if with_joint else None) - y).abs().mean() / y.abs().mean())
 
-    assert fit(True) < (0.6 if cls is DeformationGCN else 0.2)
+    assert fit(True) < (0.6 if cls is DeformationGCN and not options else 0.2)
     assert fit(False) > 0.95  # nothing to learn it from
 
 

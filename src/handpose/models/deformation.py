@@ -107,6 +107,9 @@ class DeformationGCN(nn.Module):
             Eq. 5 gives every node the same global feature). Set by the stage from ``model.joint_features``.
         joint_feature_reduce: width of the linear map (shared by the nodes) that each joint's features pass through
             before they join its node's input.
+        self_weight: every graph convolution with its own weight for the self-loops (SemGCN's layer,
+            :class:`~handpose.models.graph.GraphConv`): a joint's own input then reaches its Δ without being blended
+            with its neighbours'. Not in the paper, whose graph convolution is Kipf's.
 
     Shapes:
         ``forward(prior_joints (B, 21, 3) mm, features (B, F), joint_features (B, 21, C) or None) → delta
@@ -128,6 +131,7 @@ class DeformationGCN(nn.Module):
         node_identity: bool = False,
         joint_feature_dim: int = 0,
         joint_feature_reduce: int = 64,
+        self_weight: bool = False,
     ) -> None:
         super().__init__()
         if num_blocks < 1:
@@ -155,14 +159,17 @@ class DeformationGCN(nn.Module):
         self.blocks = nn.Sequential(
             *(
                 GraphResBlock(
-                    widths[i], widths[i + 1], norm=norm, activation=activation, dropout=dropout, adjacency=adjacency
+                    widths[i], widths[i + 1], norm=norm, activation=activation, dropout=dropout, adjacency=adjacency,
+                    self_weight=self_weight,
                 )
                 for i in range(num_blocks)
             )
         )
         self.output_norm: nn.Module = NodeNorm(norm, hidden) if output_norm else nn.Identity()
-        self.head = GraphConv(hidden, 3, adjacency=adjacency)
+        self.head = GraphConv(hidden, 3, adjacency=adjacency, self_weight=self_weight)
         nn.init.zeros_(self.head.weight)
+        if self.head.weight_self is not None:
+            nn.init.zeros_(self.head.weight_self)
         nn.init.zeros_(self.head.bias)
 
     def forward(

@@ -25,17 +25,31 @@ class GraphConv(nn.Module):
     Â is a non-persistent buffer: it follows ``.to(device)`` but stays out of checkpoints, so a checkpoint does
     not pin the graph and always loads against the current skeleton.
 
+    With ``self_weight`` the self-loops get their own weight, as in SemGCN's graph convolution (Zhao et al., CVPR
+    2019): ``X' = D X W_self + (Â − D) X W + b`` with ``D = diag(Â)``. Kipf's layer applies one W to a node and its
+    neighbours alike, so every output is a fixed blend of the node's and its neighbours' (what a node alone
+    carries, e.g. a feature read at its joint, cannot reach its own output undiluted); with W_self it can. At
+    ``W_self = W`` the two layers are the same.
+
     Args:
         in_features: channels C_in of every node.
         out_features: channels C_out of every node.
         adjacency: ``"symmetric"`` or ``"row"``.
         bias: add a learnable per-channel bias b ``(C_out,)``.
+        self_weight: a separate weight W_self for the self-loops (above); False is Kipf's layer.
 
     Shapes:
         input ``(..., 21, C_in)`` (usually ``(B, 21, C_in)``) → output ``(..., 21, C_out)``.
     """
 
-    def __init__(self, in_features: int, out_features: int, adjacency: str = "symmetric", bias: bool = True) -> None:
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        adjacency: str = "symmetric",
+        bias: bool = True,
+        self_weight: bool = False,
+    ) -> None:
         super().__init__()
         if adjacency not in ADJACENCY_MODES:
             raise ValueError(
@@ -47,14 +61,22 @@ class GraphConv(nn.Module):
         self.in_features = in_features
         self.out_features = out_features
         self.adjacency = adjacency
-        self.register_buffer("adj", torch.from_numpy(skeleton.normalized_adjacency(adjacency)), persistent=False)
+        adj = torch.from_numpy(skeleton.normalized_adjacency(adjacency))
+        self.self_weight = bool(self_weight)
+        if self.self_weight:  # Â split into its diagonal D (the self-loops) and the rest
+            self.register_buffer("adj_self", adj.diagonal().clone()[:, None], persistent=False)
+            adj = adj - torch.diag(adj.diagonal())
+        self.register_buffer("adj", adj, persistent=False)
         # W is (C_in, C_out) as in Kipf's X W; Glorot init as in Kipf's paper (pygcn#55: with it, row ≈ symmetric).
         self.weight = nn.Parameter(torch.empty(in_features, out_features))
+        self.weight_self = nn.Parameter(torch.empty(in_features, out_features)) if self.self_weight else None
         self.bias = nn.Parameter(torch.empty(out_features)) if bias else None
         self.reset_parameters()
 
     def reset_parameters(self) -> None:
         nn.init.xavier_uniform_(self.weight)
+        if self.weight_self is not None:
+            nn.init.xavier_uniform_(self.weight_self)
         if self.bias is not None:
             nn.init.zeros_(self.bias)
 
@@ -69,12 +91,17 @@ class GraphConv(nn.Module):
             out = torch.matmul(self.adj, torch.matmul(x, self.weight))
         else:
             out = torch.matmul(torch.matmul(self.adj, x), self.weight)
+        if self.weight_self is not None:
+            out = out + torch.matmul(self.adj_self * x, self.weight_self)
         if self.bias is not None:
             out = out + self.bias
         return out
 
     def extra_repr(self) -> str:
-        return f"{self.in_features}, {self.out_features}, adjacency={self.adjacency!r}, bias={self.bias is not None}"
+        return (
+            f"{self.in_features}, {self.out_features}, adjacency={self.adjacency!r}, bias={self.bias is not None}, "
+            f"self_weight={self.self_weight}"
+        )
 
 
 class NodeNorm(nn.Module):
@@ -150,6 +177,7 @@ class GraphResBlock(nn.Module):
         dropout: dropout probability after the first activation.
         adjacency: Â normalisation of every GraphConv in the block (``"symmetric"`` or ``"row"``).
         num_groups: groups for ``norm="group"``.
+        self_weight: every ``GraphConv`` of the block with its own self-loop weight (``GraphConv``'s ``self_weight``).
 
     Shapes:
         ``(B, 21, C_in)`` → ``(B, 21, C_out)``.
@@ -164,19 +192,21 @@ class GraphResBlock(nn.Module):
         dropout: float = 0.0,
         adjacency: str = "symmetric",
         num_groups: int = 8,
+        self_weight: bool = False,
     ) -> None:
         super().__init__()
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"GraphResBlock: dropout must be in [0, 1), got {dropout}")
-        self.conv1 = GraphConv(in_features, out_features, adjacency=adjacency)
+        conv = {"adjacency": adjacency, "self_weight": self_weight}
+        self.conv1 = GraphConv(in_features, out_features, **conv)
         self.norm1 = NodeNorm(norm, out_features, num_groups=num_groups)
         self.act1 = make_activation(activation)
         self.dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
-        self.conv2 = GraphConv(out_features, out_features, adjacency=adjacency)
+        self.conv2 = GraphConv(out_features, out_features, **conv)
         self.norm2 = NodeNorm(norm, out_features, num_groups=num_groups)
         self.act2 = make_activation(activation)
         self.skip: nn.Module = (
-            GraphConv(in_features, out_features, adjacency=adjacency) if in_features != out_features else nn.Identity()
+            GraphConv(in_features, out_features, **conv) if in_features != out_features else nn.Identity()
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
