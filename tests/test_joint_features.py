@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -139,3 +140,22 @@ def test_the_option_reaches_both_refining_stages():
     assert list(cfg.stage.generator.module.joint_features) == ["layer3"]
     assert list(cfg.stage.adversarial.module.joint_features) == ["layer3"]
     assert list(compose_train([]).stage.generator.module.joint_features) == []
+
+
+def test_a_stage_with_joint_features_exports_to_onnx_as_it_runs(tmp_path):
+    """The sampling is in the exported graph (ONNX GridSample): ONNX Runtime gives the stage's own joints."""
+    ort = pytest.importorskip("onnxruntime")
+    from handpose.export import export_onnx
+
+    options = {"hidden": 32, "num_layers": 3, "feature_reduce": 16}
+    stage = GeneratorStage(image_size=64, deformation="fc", deformation_options=options, joint_features=["layer2"])
+    torch.nn.init.normal_(stage.deform.head.weight, std=1e-2)  # Δ ≠ 0, so the read features matter
+    stage.eval()
+    path = export_onnx(stage, str(tmp_path / "generator.onnx"), 64)
+    image = torch.randn(3, 3, 64, 64, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        pred = stage(image)
+    assert (pred.joints3d - pred.prior.joints3d).abs().max() > 0.1
+    session = ort.InferenceSession(path)
+    joints3d = session.run(None, {session.get_inputs()[0].name: image.numpy()})[0]
+    np.testing.assert_allclose(joints3d, pred.joints3d.numpy(), atol=1e-3)
