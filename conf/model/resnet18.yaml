@@ -35,6 +35,7 @@ deformation_options:
   coord_scale_mm: 100.0
   output_norm: true   # departure: one normalisation before the zero-initialised output layer (steadier start)
   node_identity: false   # true: a one-hot joint index at every node (not in the paper; no better: docs/benchmark.md)
+  self_weight: false   # true: the GCN's self-loops with their own weight (SemGCN's layer; not in the paper)
 # Stage III critic: "multi" (image feature + pose + KCS, the paper) or "single" (pose only, ablation).
 critic: multi
 critic_options:
