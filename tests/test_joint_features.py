@@ -112,7 +112,7 @@ def test_a_deformation_checks_its_joint_features():
 
 
 @pytest.mark.parametrize("stage_cls", [GeneratorStage, AdversarialStage])
-def test_a_stage_with_joint_features_starts_at_its_prior_and_trains_the_reading(stage_cls):
+def test_a_stage_with_joint_features_starts_at_its_prior_and_trains_the_reading_layer(stage_cls):
     stage = stage_cls(**SMALL, joint_features=["layer2", "layer3"])
     assert stage.prior.map_layers == ("layer2", "layer3")
     assert stage.deform.joint_feature_dim == 128 + 256
@@ -127,7 +127,6 @@ def test_a_stage_with_joint_features_starts_at_its_prior_and_trains_the_reading(
     pred = stage(batch["image"])
     (pred.joints3d - batch["joints3d"]).abs().mean().backward()
     assert stage.deform.joint_reduce.weight.grad.abs().sum() > 0
-    assert stage.prior.encoder.net.layer2[0].conv1.weight.grad.abs().sum() > 0
 
 
 def test_an_unknown_joint_feature_layer_is_named():

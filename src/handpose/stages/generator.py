@@ -123,7 +123,6 @@ class GeneratorStage(HandPoseStage):
         local: tuple[Tensor, ...] = ()  # the per-joint features, when the deformation reads any
         if self.prior.map_layers:
             maps = [prior.feature_maps[name] for name in self.prior.map_layers]
-            maps = [m.detach() for m in maps] if self.hparams.detach_prior else maps
             local = (sample_at_joints(maps, prior.joints2d, self.prior.image_size),)
         if self.hparams.get("deformation_frame", "camera") == "hand":
             rot = prior.global_orient.detach() if self.hparams.detach_prior else prior.global_orient
