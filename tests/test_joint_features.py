@@ -158,3 +158,20 @@ def test_a_stage_with_joint_features_exports_to_onnx_as_it_runs(tmp_path):
     session = ort.InferenceSession(path)
     joints3d = session.run(None, {session.get_inputs()[0].name: image.numpy()})[0]
     np.testing.assert_allclose(joints3d, pred.joints3d.numpy(), atol=1e-3)
+
+
+def test_a_wrong_joint_feature_setting_stops_before_anything_trains(tmp_path):
+    """Checked with the rest of the config (``validate_train_config``), before data or a stage is built."""
+    from handpose.utils.schema import validate_train_config
+
+    def problem(overrides: list[str]) -> str:
+        with pytest.raises(ConfigError) as info:
+            validate_train_config(compose_train(overrides, output_dir=str(tmp_path)))
+        return str(info.value)
+
+    message = problem(["model.joint_features=[layer9]"])
+    assert "model.joint_features=['layer9']" in message and "'layer1', 'layer2', 'layer3', 'layer4'" in message
+    message = problem(["+model.deformation_options.joint_feature_dim=3"])
+    assert "deformation_options.joint_feature_dim=3" in message and "unknown key" in message
+    assert "joint_feature_reduce" in problem(["+model.deformation_options.joint_feature_reduce=0"])
+    validate_train_config(compose_train(["model.joint_features=[layer2,layer3]"], output_dir=str(tmp_path)))

@@ -363,6 +363,12 @@ def _backbones() -> list[str]:
     return sorted(FEATURE_DIMS)
 
 
+def _map_layers() -> tuple[str, ...]:
+    from handpose.models.backbone import MAP_LAYERS
+
+    return MAP_LAYERS
+
+
 def _eval_counts() -> tuple[str, ...]:
     from handpose.stages.base import EVAL_COUNTS
 
@@ -457,6 +463,7 @@ RULES: dict[str, dict[str, Rule]] = {
         "thresholds_2d": if_str(one_of(_presets(2), " (a 2D threshold preset, or a list of px)")),
         "deformation": one_of(_deformation_kinds),
         "deformation_frame": one_of(_deformation_frames),
+        "joint_features": each(one_of(_map_layers, " (an encoder stage whose maps are read at the joints)")),
         "critic": one_of(_critic_kinds),
         "n_critic": at_least(1, " (critic steps per batch)"),
         "gradient_clip": at_least(0, " (0 disables clipping)"),
@@ -470,6 +477,7 @@ RULES: dict[str, dict[str, Rule]] = {
         "num_blocks": POSITIVE_INT,
         "num_layers": at_least(2, " (hidden layers + the output layer)"),
         "feature_reduce": POSITIVE_INT,
+        "joint_feature_reduce": POSITIVE_INT,
         "coord_scale_mm": above(0),
         "dropout": PROBABILITY,
         "norm": one_of(_graph("NORMS")),
@@ -568,7 +576,7 @@ def _augment_class() -> dict[str, type]:
 #: A target's parameter that is a dict of keyword arguments for another class: (the parameter naming the kind, or
 #: None for one class; the classes by kind; the arguments the receiver fills in itself).
 OPTION_DICTS: dict[str, tuple[str | None, Callable[[], dict[str, type]], tuple[str, ...]]] = {
-    "deformation_options": ("deformation", _deformation_classes, ("feature_dim",)),
+    "deformation_options": ("deformation", _deformation_classes, ("feature_dim", "joint_feature_dim")),
     "critic_options": ("critic", _critic_classes, ("feature_dim",)),
     "hand_model": (None, _hand_model_class, ()),
     "augment": (None, _augment_class, ()),
