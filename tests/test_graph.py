@@ -97,6 +97,47 @@ def test_a_self_weight_acts_on_the_self_loops_alone(mode):
     torch.testing.assert_close(layer(x2)[:, 0], y[:, 0], rtol=0, atol=0)
 
 
+@pytest.mark.parametrize("mode", ["symmetric", "row"])
+@pytest.mark.parametrize("self_weight", [False, True])
+def test_directed_gives_the_children_their_own_weight(mode, self_weight):
+    """``directed``: the edges from a joint to its children (from ``skeleton.PARENTS``) take W_child, the parent's
+    edge (and the self-loop, unless ``self_weight``) W, node by node against a hand-written loop; with every weight
+    equal it is Kipf's layer; with W = W_self = 0 a joint's output no longer depends on its parent's input."""
+    layer = GraphConv(5, 7, adjacency=mode, self_weight=self_weight, directed=True).double()
+    with torch.no_grad():
+        layer.bias.normal_()
+    x = torch.randn(3, 21, 5, dtype=torch.float64)
+    w, w_child, b = layer.weight.detach(), layer.weight_child.detach(), layer.bias.detach()
+    w_self = layer.weight_self.detach() if self_weight else w
+    nbrs = _neighbours_from_parents()
+    deg = [len(n) + 1 for n in nbrs]
+    want = torch.zeros(3, 21, 7, dtype=torch.float64) + b
+    for i in range(21):
+        for j in [i] + nbrs[i]:
+            a = 1.0 / math.sqrt(deg[i] * deg[j]) if mode == "symmetric" else 1.0 / deg[i]
+            weight = w_self if j == i else (w_child if skeleton.PARENTS[j] == i else w)
+            want[:, i] += a * (x[:, j] @ weight)
+    torch.testing.assert_close(layer(x), want, rtol=1e-6, atol=1e-6)
+    kipf = GraphConv(5, 7, adjacency=mode).double()
+    with torch.no_grad():
+        kipf.weight.copy_(w)
+        kipf.bias.copy_(b)
+        layer.weight_child.copy_(w)
+        if self_weight:
+            layer.weight_self.copy_(w)
+    torch.testing.assert_close(layer(x), kipf(x), rtol=1e-6, atol=1e-6)
+    with torch.no_grad():
+        layer.weight.zero_()
+        if self_weight:
+            layer.weight_self.zero_()
+    y = layer(x)
+    x2 = x.clone()
+    x2[:, 5] = torch.randn_like(x2[:, 5])  # index MCP, the parent of index PIP (6) and a child of the wrist (0)
+    y2 = layer(x2)
+    torch.testing.assert_close(y2[:, 6], y[:, 6], rtol=0, atol=0)  # its child's output: untouched
+    assert (y2[:, 0] - y[:, 0]).abs().max() > 1e-3  # its parent's output: moved
+
+
 def test_normalisations_as_specified():
     # Â is float32 (from the skeleton module): tolerances are float32-level.
     sym = GraphConv(1, 1, adjacency="symmetric").adj.double()
@@ -247,3 +288,54 @@ def test_node_identity_is_a_gcn_option_the_fc_ablation_ignores():
     assert model.node_identity and model.blocks[0].conv1.in_features == 3 + 64 + 21
     assert "node_ids" not in model.state_dict()  # fixed, not a checkpointed weight
     assert isinstance(build_deformation("fc", 8, node_identity=True), DeformationFC)
+
+
+def test_a_gcn_learns_bone_directions_with_the_spatial_partition():
+    """Target Δ_j = 10 mm along the unit bone vector from j's parent to j (random joints, no image feature). Kipf's
+    layer sums a joint's parent and child with one weight, so a middle joint's output cannot separate the two
+    directions; with the self-loops and the children on weights of their own (``self_weight`` + ``directed``,
+    ST-GCN's spatial partition) the two-block GCN learns it (measured: 0.71 of the offset left for Kipf's layer,
+    0.24 with ``self_weight``, 0.31 with ``directed``, 0.07 with both)."""
+    parents = torch.tensor([max(p, 0) for p in skeleton.PARENTS])
+    gen = torch.Generator().manual_seed(0)
+
+    def data(n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        x = torch.randn(n, 21, 3, generator=gen) * 30
+        bone = x - x[:, parents]
+        unit = bone / bone.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        unit[:, 0] = 0.0
+        return x, torch.zeros(n, 8), 10.0 * unit
+
+    def fit(**options: bool) -> float:
+        torch.manual_seed(0)
+        net = DeformationGCN(8, hidden=64, num_blocks=2, feature_reduce=4, norm="none", **options)
+        opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+        for _ in range(400):
+            x, f, y = data(64)
+            loss = (net(x, f) - y).norm(dim=-1).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        x, f, y = data(512)
+        with torch.no_grad():
+            return float((net(x, f) - y).norm(dim=-1)[:, 1:].mean() / 10.0)
+
+    assert fit() > 0.5
+    assert fit(directed=True, self_weight=True) < 0.15
+
+
+def test_pose_context_reaches_joints_beyond_the_receptive_field():
+    """One block and the head are three graph convolutions: the thumb tip is eight edges from the little-finger
+    tip, so without ``pose_context`` its Δ cannot depend on that tip's coordinate, and with it (the whole pose at
+    every node) it does; the zero start holds either way."""
+    prior, features = _inputs(feature_dim=8)
+    moved = prior.clone()
+    moved[:, 20] += 25.0  # the little-finger tip
+    for context in (False, True):
+        model = DeformationGCN(8, hidden=16, num_blocks=1, feature_reduce=4, pose_context=context).eval()
+        assert torch.equal(model(prior, features), torch.zeros(4, 21, 3))
+        with torch.no_grad():
+            model.head.weight.normal_()
+        thumb_tip = (model(moved, features) - model(prior, features))[:, 4]
+        assert (thumb_tip.abs().max() > 1e-4) == context
+    assert model.blocks[0].conv1.in_features == 3 + 4 + 63

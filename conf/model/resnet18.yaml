@@ -36,6 +36,8 @@ deformation_options:
   output_norm: true   # departure: one normalisation before the zero-initialised output layer (steadier start)
   node_identity: false   # true: a one-hot joint index at every node (not in the paper; no better: docs/benchmark.md)
   self_weight: false   # true: the GCN's self-loops with their own weight (SemGCN's layer; not in the paper)
+  directed: false   # true: the GCN's edges to a joint's children with their own weight (ST-GCN's partition; not in the paper)
+  pose_context: false   # true: the whole prior pose at every node, beside the image feature (not in the paper)
 # Stage III critic: "multi" (image feature + pose + KCS, the paper) or "single" (pose only, ablation).
 critic: multi
 critic_options:

@@ -110,6 +110,13 @@ class DeformationGCN(nn.Module):
         self_weight: every graph convolution with its own weight for the self-loops (SemGCN's layer,
             :class:`~handpose.models.graph.GraphConv`): a joint's own input then reaches its Δ without being blended
             with its neighbours'. Not in the paper, whose graph convolution is Kipf's.
+        directed: every graph convolution with its own weight for a joint's children, apart from its parent
+            (:class:`~handpose.models.graph.GraphConv`; with ``self_weight`` ST-GCN's spatial partition): a joint
+            can then tell the direction to its parent from the direction to its child. Not in the paper.
+        pose_context: every node's input also holds the whole prior pose (its 63 coordinates / ``coord_scale_mm``,
+            the same at every node, as the image feature is), so a joint's Δ can depend on where every other joint
+            is without passing through the layers' neighbourhoods (the FC ablation sees the whole pose by
+            construction). Not in the paper.
 
     Shapes:
         ``forward(prior_joints (B, 21, 3) mm, features (B, F), joint_features (B, 21, C) or None) → delta
@@ -132,6 +139,8 @@ class DeformationGCN(nn.Module):
         joint_feature_dim: int = 0,
         joint_feature_reduce: int = 64,
         self_weight: bool = False,
+        directed: bool = False,
+        pose_context: bool = False,
     ) -> None:
         super().__init__()
         if num_blocks < 1:
@@ -150,6 +159,9 @@ class DeformationGCN(nn.Module):
         if self.node_identity:  # a fixed one-hot per joint: the first layer's weights on it are the learnable part
             self.register_buffer("node_ids", torch.eye(skeleton.NUM_JOINTS), persistent=False)
             node_in += skeleton.NUM_JOINTS
+        self.pose_context = bool(pose_context)
+        if self.pose_context:
+            node_in += 3 * skeleton.NUM_JOINTS
         self.joint_feature_dim = _joint_width("DeformationGCN", joint_feature_dim, joint_feature_reduce)
         self.joint_reduce: nn.Module | None = None
         if self.joint_feature_dim:
@@ -160,16 +172,16 @@ class DeformationGCN(nn.Module):
             *(
                 GraphResBlock(
                     widths[i], widths[i + 1], norm=norm, activation=activation, dropout=dropout, adjacency=adjacency,
-                    self_weight=self_weight,
+                    self_weight=self_weight, directed=directed,
                 )
                 for i in range(num_blocks)
             )
         )
         self.output_norm: nn.Module = NodeNorm(norm, hidden) if output_norm else nn.Identity()
-        self.head = GraphConv(hidden, 3, adjacency=adjacency, self_weight=self_weight)
-        nn.init.zeros_(self.head.weight)
-        if self.head.weight_self is not None:
-            nn.init.zeros_(self.head.weight_self)
+        self.head = GraphConv(hidden, 3, adjacency=adjacency, self_weight=self_weight, directed=directed)
+        for weight in (self.head.weight, self.head.weight_self, self.head.weight_child):
+            if weight is not None:
+                nn.init.zeros_(weight)
         nn.init.zeros_(self.head.bias)
 
     def forward(
@@ -184,6 +196,8 @@ class DeformationGCN(nn.Module):
         parts = [prior_joints / self.coord_scale_mm, f[:, None, :].expand(-1, skeleton.NUM_JOINTS, -1)]
         if self.node_identity:
             parts.append(self.node_ids.to(f.dtype)[None].expand(b, -1, -1))
+        if self.pose_context:
+            parts.append((prior_joints.flatten(1) / self.coord_scale_mm)[:, None, :].expand(-1, skeleton.NUM_JOINTS, -1))
         if self.joint_reduce is not None:
             parts.append(self.joint_reduce(joint_features).to(f.dtype))
         nodes = torch.cat(parts, dim=-1)

@@ -31,12 +31,22 @@ class GraphConv(nn.Module):
     carries, e.g. a feature read at its joint, cannot reach its own output undiluted); with W_self it can. At
     ``W_self = W`` the two layers are the same.
 
+    With ``directed`` a node's children (its neighbours farther from the wrist) get a weight of their own,
+    W_child, apart from its parent's (the neighbour closer to the wrist, which keeps W): ``X' = (Â − Â_c) X W +
+    Â_c X W_child + b``, with Â_c the entries of Â at (joint, child of that joint); with ``self_weight`` as well
+    the self-loops take W_self, so the three sets are the "spatial configuration" partition of ST-GCN (Yan et
+    al., AAAI 2018: the node, its centripetal and its centrifugal neighbours). Kipf's layer sums parent and
+    children with one weight, so a middle joint cannot tell the direction to its parent from the direction to its
+    child (a bone's direction, along which a fingertip keypoint moves, is lost in the sum); with W_child it can.
+    At ``W_child = W`` the layer is the undirected one.
+
     Args:
         in_features: channels C_in of every node.
         out_features: channels C_out of every node.
         adjacency: ``"symmetric"`` or ``"row"``.
         bias: add a learnable per-channel bias b ``(C_out,)``.
         self_weight: a separate weight W_self for the self-loops (above); False is Kipf's layer.
+        directed: a separate weight W_child for the edges to a node's children (above); False is Kipf's layer.
 
     Shapes:
         input ``(..., 21, C_in)`` (usually ``(B, 21, C_in)``) → output ``(..., 21, C_out)``.
@@ -49,6 +59,7 @@ class GraphConv(nn.Module):
         adjacency: str = "symmetric",
         bias: bool = True,
         self_weight: bool = False,
+        directed: bool = False,
     ) -> None:
         super().__init__()
         if adjacency not in ADJACENCY_MODES:
@@ -66,10 +77,18 @@ class GraphConv(nn.Module):
         if self.self_weight:  # Â split into its diagonal D (the self-loops) and the rest
             self.register_buffer("adj_self", adj.diagonal().clone()[:, None], persistent=False)
             adj = adj - torch.diag(adj.diagonal())
+        self.directed = bool(directed)
+        if self.directed:  # the entries (joint, one of its children) of Â, apart from the rest
+            children = torch.zeros_like(adj)
+            for child, parent in skeleton.BONES:
+                children[parent, child] = 1.0
+            self.register_buffer("adj_child", adj * children, persistent=False)
+            adj = adj * (1.0 - children)
         self.register_buffer("adj", adj, persistent=False)
         # W is (C_in, C_out) as in Kipf's X W; Glorot init as in Kipf's paper (pygcn#55: with it, row ≈ symmetric).
         self.weight = nn.Parameter(torch.empty(in_features, out_features))
         self.weight_self = nn.Parameter(torch.empty(in_features, out_features)) if self.self_weight else None
+        self.weight_child = nn.Parameter(torch.empty(in_features, out_features)) if self.directed else None
         self.bias = nn.Parameter(torch.empty(out_features)) if bias else None
         self.reset_parameters()
 
@@ -77,6 +96,8 @@ class GraphConv(nn.Module):
         nn.init.xavier_uniform_(self.weight)
         if self.weight_self is not None:
             nn.init.xavier_uniform_(self.weight_self)
+        if self.weight_child is not None:
+            nn.init.xavier_uniform_(self.weight_child)
         if self.bias is not None:
             nn.init.zeros_(self.bias)
 
@@ -86,21 +107,25 @@ class GraphConv(nn.Module):
             raise ValueError(
                 f"GraphConv: expected input (..., {skeleton.NUM_JOINTS}, {self.in_features}), got {tuple(x.shape)}"
             )
-        # Multiply by W first when it shrinks the width: Â then acts on fewer channels (same result, fewer FLOPs).
-        if self.out_features <= self.in_features:
-            out = torch.matmul(self.adj, torch.matmul(x, self.weight))
-        else:
-            out = torch.matmul(torch.matmul(self.adj, x), self.weight)
+        out = self._propagate(self.adj, x, self.weight)
+        if self.weight_child is not None:
+            out = out + self._propagate(self.adj_child, x, self.weight_child)
         if self.weight_self is not None:
             out = out + torch.matmul(self.adj_self * x, self.weight_self)
         if self.bias is not None:
             out = out + self.bias
         return out
 
+    def _propagate(self, adj: torch.Tensor, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """``adj X W``, multiplying by W first when it shrinks the width (adj then acts on fewer channels)."""
+        if self.out_features <= self.in_features:
+            return torch.matmul(adj, torch.matmul(x, weight))
+        return torch.matmul(torch.matmul(adj, x), weight)
+
     def extra_repr(self) -> str:
         return (
             f"{self.in_features}, {self.out_features}, adjacency={self.adjacency!r}, bias={self.bias is not None}, "
-            f"self_weight={self.self_weight}"
+            f"self_weight={self.self_weight}, directed={self.directed}"
         )
 
 
@@ -178,6 +203,8 @@ class GraphResBlock(nn.Module):
         adjacency: Â normalisation of every GraphConv in the block (``"symmetric"`` or ``"row"``).
         num_groups: groups for ``norm="group"``.
         self_weight: every ``GraphConv`` of the block with its own self-loop weight (``GraphConv``'s ``self_weight``).
+        directed: every ``GraphConv`` of the block with its own weight for the children (``GraphConv``'s
+            ``directed``).
 
     Shapes:
         ``(B, 21, C_in)`` → ``(B, 21, C_out)``.
@@ -193,11 +220,12 @@ class GraphResBlock(nn.Module):
         adjacency: str = "symmetric",
         num_groups: int = 8,
         self_weight: bool = False,
+        directed: bool = False,
     ) -> None:
         super().__init__()
         if not 0.0 <= dropout < 1.0:
             raise ValueError(f"GraphResBlock: dropout must be in [0, 1), got {dropout}")
-        conv = {"adjacency": adjacency, "self_weight": self_weight}
+        conv = {"adjacency": adjacency, "self_weight": self_weight, "directed": directed}
         self.conv1 = GraphConv(in_features, out_features, **conv)
         self.norm1 = NodeNorm(norm, out_features, num_groups=num_groups)
         self.act1 = make_activation(activation)
