@@ -141,13 +141,32 @@ def test_the_option_reaches_both_refining_stages():
     assert list(compose_train([]).stage.generator.module.joint_features) == []
 
 
-def test_a_stage_with_joint_features_exports_to_onnx_as_it_runs(tmp_path):
-    """The sampling is in the exported graph (ONNX GridSample): ONNX Runtime gives the stage's own joints."""
+@pytest.mark.parametrize(
+    "deformation, options",
+    [
+        ("fc", {"hidden": 32, "num_layers": 3, "feature_reduce": 16}),
+        (
+            "gcn",
+            {
+                "hidden": 32,
+                "num_blocks": 1,
+                "feature_reduce": 16,
+                "self_weight": True,
+                "directed": True,
+                "pose_context": True,
+            },
+        ),
+    ],
+)
+def test_a_stage_with_joint_features_exports_to_onnx_as_it_runs(deformation, options, tmp_path):
+    """The sampling is in the exported graph (ONNX GridSample): ONNX Runtime gives the stage's own joints (the GCN
+    with every layer option on, so its extra weights and buffers are in the graph too)."""
     ort = pytest.importorskip("onnxruntime")
     from handpose.export import export_onnx
 
-    options = {"hidden": 32, "num_layers": 3, "feature_reduce": 16}
-    stage = GeneratorStage(image_size=64, deformation="fc", deformation_options=options, joint_features=["layer2"])
+    stage = GeneratorStage(
+        image_size=64, deformation=deformation, deformation_options=options, joint_features=["layer2"]
+    )
     torch.nn.init.normal_(stage.deform.head.weight, std=1e-2)  # Δ ≠ 0, so the read features matter
     stage.eval()
     path = export_onnx(stage, str(tmp_path / "generator.onnx"), 64)

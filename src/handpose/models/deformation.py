@@ -197,7 +197,8 @@ class DeformationGCN(nn.Module):
         if self.node_identity:
             parts.append(self.node_ids.to(f.dtype)[None].expand(b, -1, -1))
         if self.pose_context:
-            parts.append((prior_joints.flatten(1) / self.coord_scale_mm)[:, None, :].expand(-1, skeleton.NUM_JOINTS, -1))
+            pose = prior_joints.flatten(1) / self.coord_scale_mm
+            parts.append(pose[:, None, :].expand(-1, skeleton.NUM_JOINTS, -1))
         if self.joint_reduce is not None:
             parts.append(self.joint_reduce(joint_features).to(f.dtype))
         nodes = torch.cat(parts, dim=-1)
