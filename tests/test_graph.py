@@ -45,6 +45,15 @@ def _reference_graph_conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Ten
     return out + bias
 
 
+def _kipf_layer(weight: torch.Tensor, bias: torch.Tensor, mode: str) -> GraphConv:
+    """Kipf's layer (float64) with the given W and b."""
+    layer = GraphConv(weight.shape[0], weight.shape[1], adjacency=mode).double()
+    with torch.no_grad():
+        layer.weight.copy_(weight)
+        layer.bias.copy_(bias)
+    return layer
+
+
 def test_hand_degrees_known():
     # Wrist joins 5 fingers, fingertips have only their parent, every other joint a parent and a child.
     deg = [len(n) for n in _neighbours_from_parents()]
@@ -83,12 +92,9 @@ def test_a_self_weight_acts_on_the_self_loops_alone(mode):
     # the reference layer with W on every edge, minus its self-loop term, plus the self-loop term with W_self
     want = _reference_graph_conv(x, w, b, mode) - own * (x @ w) + own * (x @ w_self)
     torch.testing.assert_close(layer(x), want, rtol=1e-6, atol=1e-6)
-    kipf = GraphConv(5, 7, adjacency=mode).double()
     with torch.no_grad():
-        kipf.weight.copy_(w)
-        kipf.bias.copy_(b)
         layer.weight_self.copy_(w)
-    torch.testing.assert_close(layer(x), kipf(x), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(layer(x), _kipf_layer(w, b, mode)(x), rtol=1e-6, atol=1e-6)
     with torch.no_grad():
         layer.weight.zero_()
     y = layer(x)
@@ -118,14 +124,11 @@ def test_directed_gives_the_children_their_own_weight(mode, self_weight):
             weight = w_self if j == i else (w_child if skeleton.PARENTS[j] == i else w)
             want[:, i] += a * (x[:, j] @ weight)
     torch.testing.assert_close(layer(x), want, rtol=1e-6, atol=1e-6)
-    kipf = GraphConv(5, 7, adjacency=mode).double()
     with torch.no_grad():
-        kipf.weight.copy_(w)
-        kipf.bias.copy_(b)
         layer.weight_child.copy_(w)
         if self_weight:
             layer.weight_self.copy_(w)
-    torch.testing.assert_close(layer(x), kipf(x), rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(layer(x), _kipf_layer(w, b, mode)(x), rtol=1e-6, atol=1e-6)
     with torch.no_grad():
         layer.weight.zero_()
         if self_weight:
