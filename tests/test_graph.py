@@ -203,6 +203,7 @@ def _inputs(batch: int = 4, feature_dim: int = 32) -> tuple[torch.Tensor, torch.
     [
         lambda: DeformationGCN(32, hidden=32, num_blocks=2, feature_reduce=16),
         lambda: DeformationGCN(32, hidden=32, num_blocks=1, feature_reduce=None, norm="layer"),
+        lambda: DeformationGCN(32, hidden=32, num_blocks=2, feature_reduce=16, self_weight=True, directed=True),
         lambda: DeformationFC(32, hidden=64, num_layers=3, feature_reduce=16),
     ],
 )
