@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import pytest
 import torch
@@ -32,16 +33,22 @@ def _neighbours_from_parents() -> list[list[int]]:
     return nbrs
 
 
-def _reference_graph_conv(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, mode: str) -> torch.Tensor:
-    """out_i = Σ_{j ∈ N(i) ∪ {i}} w_ij (x_j W) + b, with w_ij from the degrees (self-loop included), node by node."""
+def _reference_graph_conv(
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    bias: torch.Tensor,
+    mode: str,
+    edge_weight: Callable[[int, int], torch.Tensor] | None = None,
+) -> torch.Tensor:
+    """out_i = Σ_{j ∈ N(i) ∪ {i}} w_ij (x_j W_ij) + b, with w_ij from the degrees (self-loop included), node by
+    node; W_ij = ``edge_weight(i, j)`` where given, else ``weight`` on every edge."""
     nbrs = _neighbours_from_parents()
     deg = [len(n) + 1 for n in nbrs]
-    xw = x @ weight
     out = torch.zeros(x.shape[0], 21, weight.shape[1], dtype=x.dtype)
     for i in range(21):
         for j in [i] + nbrs[i]:
             w = 1.0 / math.sqrt(deg[i] * deg[j]) if mode == "symmetric" else 1.0 / deg[i]
-            out[:, i] += w * xw[:, j]
+            out[:, i] += w * (x[:, j] @ (edge_weight(i, j) if edge_weight is not None else weight))
     return out + bias
 
 
@@ -115,14 +122,10 @@ def test_directed_gives_the_children_their_own_weight(mode, self_weight):
     x = torch.randn(3, 21, 5, dtype=torch.float64)
     w, w_child, b = layer.weight.detach(), layer.weight_child.detach(), layer.bias.detach()
     w_self = layer.weight_self.detach() if self_weight else w
-    nbrs = _neighbours_from_parents()
-    deg = [len(n) + 1 for n in nbrs]
-    want = torch.zeros(3, 21, 7, dtype=torch.float64) + b
-    for i in range(21):
-        for j in [i] + nbrs[i]:
-            a = 1.0 / math.sqrt(deg[i] * deg[j]) if mode == "symmetric" else 1.0 / deg[i]
-            weight = w_self if j == i else (w_child if skeleton.PARENTS[j] == i else w)
-            want[:, i] += a * (x[:, j] @ weight)
+    def edge_weight(i: int, j: int) -> torch.Tensor:
+        return w_self if j == i else (w_child if skeleton.PARENTS[j] == i else w)
+
+    want = _reference_graph_conv(x, w, b, mode, edge_weight)
     torch.testing.assert_close(layer(x), want, rtol=1e-6, atol=1e-6)
     with torch.no_grad():
         layer.weight_child.copy_(w)

@@ -193,12 +193,12 @@ class DeformationGCN(nn.Module):
         b = prior_joints.shape[0]
         _check_joint_features("DeformationGCN", joint_features, b, self.joint_feature_dim)
         f = self.feature_reduce(features)
-        parts = [prior_joints / self.coord_scale_mm, f[:, None, :].expand(-1, skeleton.NUM_JOINTS, -1)]
+        coords = prior_joints / self.coord_scale_mm
+        parts = [coords, f[:, None, :].expand(-1, skeleton.NUM_JOINTS, -1)]
         if self.node_identity:
             parts.append(self.node_ids.to(f.dtype)[None].expand(b, -1, -1))
         if self.pose_context:
-            pose = prior_joints.flatten(1) / self.coord_scale_mm
-            parts.append(pose[:, None, :].expand(-1, skeleton.NUM_JOINTS, -1))
+            parts.append(coords.flatten(1)[:, None, :].expand(-1, skeleton.NUM_JOINTS, -1))
         if self.joint_reduce is not None:
             parts.append(self.joint_reduce(joint_features).to(f.dtype))
         nodes = torch.cat(parts, dim=-1)
